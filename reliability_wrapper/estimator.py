@@ -1,0 +1,218 @@
+"""The reference/evaluator reliability estimator of Yoshioka & Hashimoto (Eqs. 14-18).
+
+Sign convention: **reliability is larger for more trustworthy states** and lies in
+``[0, 1]``: 0 = never trained here (exactly 0 before the first update), toward 1 =
+well trained.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from torch import nn
+
+from ._validation import as_batch
+from .networks import first_parameter, mlp, resolve_seed, seeded
+
+
+class _AbsOneSidedGrad(torch.autograd.Function):
+    """``|x|`` whose sub-gradient at 0 is +1 instead of torch's 0.
+
+    At construction the evaluator equals the reference, so every difference is
+    exactly 0 and torch's ``abs`` gives a zero gradient: a literal implementation
+    never leaves its starting point (NOTES.md). Choosing the sub-gradient +1 at 0
+    (any value in [-1, 1] is a valid sub-gradient) breaks that symmetry while the
+    forward value, and so the exact zero before training, is untouched.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, x: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(x)
+        return x.abs()
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> torch.Tensor:
+        (x,) = ctx.saved_tensors
+        return grad * torch.where(x < 0, -1.0, 1.0).to(grad.dtype)
+
+
+def softsign_distance(reference_out: torch.Tensor, evaluator_out: torch.Tensor, *, train: bool = False) -> torch.Tensor:
+    """Eq. 14 for a batch: ``softsign(mean_k |Ref_k - Evalu_k|)`` per row, in ``[0, 1]``.
+
+    A vector output is reduced by the mean of the element-wise absolute difference
+    before the softsign (our reading for outputs wider than one value).
+
+    Rows whose network outputs overflowed (non-finite, only possible for inputs
+    near float's range) get reliability 0, the conservative value; a finite but
+    infinite difference saturates at 1.
+
+    :param reference_out: ``(batch, k)`` or ``(batch,)`` reference output.
+    :param evaluator_out: evaluator output of the same shape.
+    :param train: use the one-sided sub-gradient at 0 (for the loss).
+    :return: ``(batch,)`` reliabilities.
+    """
+    diff = reference_out - evaluator_out
+    if diff.dim() == 1:
+        diff = diff.unsqueeze(-1)
+    diff = diff.flatten(1)
+    dist = (_AbsOneSidedGrad.apply(diff) if train else diff.abs()).mean(dim=1)
+    rel = dist / (1.0 + dist)
+    if train:
+        return rel
+    ok = torch.isfinite(reference_out.reshape(len(rel), -1)).all(1) & torch.isfinite(evaluator_out.reshape(len(rel), -1)).all(1)
+    rel = torch.where(torch.isinf(dist), torch.ones_like(rel), rel)
+    return torch.where(ok, rel, torch.zeros_like(rel))
+
+
+class ReliabilityEstimator(nn.Module):
+    """Reliability of a policy per state, from a frozen reference and a trained evaluator.
+
+    Reliability (Eq. 14): ``softsign(|Ref(s) - Evalu(s)|)``, **higher = more
+    trustworthy**, in ``[0, 1]``. The evaluator starts as an exact copy of the
+    reference, so reliability is exactly 0.0 for every finite input until the
+    first :meth:`update`. Training (Eq. 17 + Eq. 18) raises it on trained states,
+    lowers it on generated irrelevant states, and keeps the evaluator near the
+    reference with ``lam / p * sum |theta_e - theta_r|^p``.
+
+    :param in_features: width of the states (or features) to score.
+    :param hidden: hidden widths of the default MLP (softsign hidden layers, linear output).
+    :param out_features: output width of the default MLP.
+    :param network: any ``nn.Module`` mapping ``(batch, in_features)`` to ``(batch, k)``;
+        replaces the default MLP. It is deep-copied into the reference and the evaluator.
+    :param lam: regularisation weight lambda of Eq. 18 (paper: L1 with 1e-4).
+    :param p: regularisation power p of Eq. 18 (1 = L1, 2 = L2).
+    :param lr: Adam learning rate (paper: 1e-3).
+    :param forget_weight: weight of the forget loss (Eq. 16) relative to Eq. 15; 1.0 is the paper.
+    :param activation: hidden activation of the default MLP.
+    :param seed: seed of the default MLP's initialisation; ``None`` draws one from torch's
+        global generator. Construction never changes torch's global random stream otherwise.
+    """
+
+    def __init__(
+        self,
+        in_features: int,
+        hidden: Sequence[int] = (64, 64),
+        out_features: int = 8,
+        *,
+        network: nn.Module | None = None,
+        lam: float = 1e-4,
+        p: float = 1.0,
+        lr: float = 1e-3,
+        forget_weight: float = 1.0,
+        activation: str = "softsign",
+        seed: int | None = None,
+    ) -> None:
+        super().__init__()
+        if not (isinstance(in_features, int) and in_features > 0):
+            raise ValueError(f"in_features must be a positive int, got {in_features!r}")
+        if lam < 0:
+            raise ValueError(f"lam must be >= 0, got {lam}")
+        if p <= 0:
+            raise ValueError(f"p must be > 0, got {p}")
+        if lr <= 0:
+            raise ValueError(f"lr must be > 0, got {lr}")
+        if forget_weight < 0:
+            raise ValueError(f"forget_weight must be >= 0, got {forget_weight}")
+        self.seed = resolve_seed(seed)
+        custom = network is not None
+        if network is None:
+            network = seeded(self.seed, lambda: mlp(in_features, hidden, out_features, activation))
+        elif not isinstance(network, nn.Module):
+            raise TypeError(f"network must be an nn.Module, got {type(network).__name__}")
+        self.reference = copy.deepcopy(network)
+        self.evaluator = copy.deepcopy(network)
+        first_parameter(self.evaluator, "network")
+        self.reference.requires_grad_(False)
+        self.in_features = in_features
+        self.config: dict[str, Any] = {
+            "in_features": in_features,
+            "hidden": [int(h) for h in hidden],
+            "out_features": int(out_features),
+            "lam": float(lam),
+            "p": float(p),
+            "lr": float(lr),
+            "forget_weight": float(forget_weight),
+            "activation": activation,
+            "seed": self.seed,
+            "custom_network": type(network).__name__ if custom else None,
+        }
+        self.register_buffer("updates_", torch.zeros((), dtype=torch.int64))
+        self.optimizer = torch.optim.Adam(self.evaluator.parameters(), lr=lr)
+
+    # -- scoring ---------------------------------------------------------------
+    @property
+    def device(self) -> torch.device:
+        return first_parameter(self.reference, "reference").device
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return first_parameter(self.reference, "reference").dtype
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Reliability of a validated ``(batch, in_features)`` tensor, differentiable."""
+        return softsign_distance(self.reference(x), self.evaluator(x))
+
+    @torch.no_grad()
+    def reliability(self, x: Any) -> torch.Tensor:
+        """Reliability per row, in ``[0, 1]``, higher = more trustworthy.
+
+        :param x: ``(batch, in_features)`` floating tensor on this estimator's device
+            (a 1-d tensor is a batch of one; float64 etc. are cast; int/bool rejected).
+        :return: ``(batch,)`` tensor.
+        """
+        return self(self._check(x))
+
+    def _check(self, x: Any, name: str = "input") -> torch.Tensor:
+        return as_batch(x, features=self.in_features, dtype=self.dtype, device=self.device, name=name)
+
+    # -- training --------------------------------------------------------------
+    def regularizer(self) -> torch.Tensor:
+        """Eq. 18: ``lam / p * sum |theta_e - theta_r|^p`` over all parameters."""
+        lam, p = self.config["lam"], self.config["p"]
+        total = torch.zeros((), device=self.device, dtype=self.dtype)
+        if lam == 0:
+            return total
+        for pe, pr in zip(self.evaluator.parameters(), self.reference.parameters()):
+            total = total + (pe - pr).abs().pow(p).sum()
+        return lam / p * total
+
+    def loss(self, trained: Any, irrelevant: Any) -> dict[str, torch.Tensor]:
+        """Eq. 15 + Eq. 16 (weighted) + Eq. 18, as differentiable tensors.
+
+        :param trained: states the policy was trained on (reliability is raised there).
+        :param irrelevant: generated irrelevant states (reliability is lowered there).
+        :return: ``{"loss", "improve", "forget", "regularizer"}``; ``loss`` is their weighted sum.
+        """
+        trained = self._check(trained, "trained")
+        irrelevant = self._check(irrelevant, "irrelevant")
+        rel_t = softsign_distance(self.reference(trained), self.evaluator(trained), train=True)
+        rel_i = softsign_distance(self.reference(irrelevant), self.evaluator(irrelevant), train=True)
+        improve = -rel_t.mean()
+        forget = rel_i.mean()
+        reg = self.regularizer()
+        return {
+            "loss": improve + self.config["forget_weight"] * forget + reg,
+            "improve": improve,
+            "forget": forget,
+            "regularizer": reg,
+        }
+
+    def update(self, trained: Any, irrelevant: Any) -> dict[str, float]:
+        """Take one Adam step on :meth:`loss`; the reference never changes.
+
+        :return: the loss terms as floats.
+        """
+        terms = self.loss(trained, irrelevant)
+        self.optimizer.zero_grad(set_to_none=True)
+        terms["loss"].backward()
+        self.optimizer.step()
+        self.updates_ += 1
+        return {k: float(v.detach()) for k, v in terms.items()}
+
+    def extra_repr(self) -> str:
+        c = self.config
+        return f"in_features={c['in_features']}, lam={c['lam']}, p={c['p']}, updates={int(self.updates_)}"
+

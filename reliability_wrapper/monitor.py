@@ -1,0 +1,208 @@
+"""A policy plus its taps and estimators: score states, train the estimators.
+
+Sign convention: ``reliability`` is larger = more trustworthy, in ``[0, 1]``;
+``uncertainty`` (RND) is larger = less known, unbounded.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from torch import nn
+
+from ._validation import ReliabilityInputError
+from .estimator import ReliabilityEstimator
+from .rnd import RNDEstimator
+from .samplers import Sampler, as_sampler, draw
+from .taps import TapSet, TapSpec, input_of
+
+BOTH = "both"
+
+
+@dataclass
+class MonitorOutput:
+    """What :meth:`ReliabilityMonitor.score` returns.
+
+    :ivar output: the policy's own output for the batch, unchanged.
+    :ivar reliability: tap name -> ``(batch,)`` reliability (higher = more trustworthy),
+        plus ``"both"`` (the mean over taps) when there are several taps.
+    :ivar uncertainty: the same for RND uncertainty (higher = less known); empty without RND.
+    """
+
+    output: Any
+    reliability: dict[str, torch.Tensor]
+    uncertainty: dict[str, torch.Tensor] = field(default_factory=dict)
+
+    def flat(self) -> dict[str, torch.Tensor]:
+        """``{"reliability/<tap>": ..., "rnd/<tap>": ...}``, the names used in logs."""
+        out = {f"reliability/{k}": v for k, v in self.reliability.items()}
+        out.update({f"rnd/{k}": v for k, v in self.uncertainty.items()})
+        return out
+
+
+def _with_both(scores: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    if len(scores) > 1:
+        scores[BOTH] = torch.stack(list(scores.values())).mean(0)
+    return scores
+
+
+def _flatten(x: torch.Tensor) -> torch.Tensor:
+    return x.flatten(1) if x.dim() > 2 else x
+
+
+class ReliabilityMonitor(nn.Module):
+    """Watch one policy at named taps with one estimator per tap and kind.
+
+    The policy is not registered as a submodule: the monitor's ``state_dict`` and
+    ``.to()`` cover the estimators only (keep it beside the model, not inside it),
+    and nothing here changes the policy's weights.
+
+    :param policy: the policy module (its forward is what :meth:`score` runs).
+    :param sampler: irrelevant-state sampler ``(n, generator) -> observations`` (or a Box-like space).
+    :param taps: name -> module (its output) or :class:`~reliability_wrapper.taps.TapSpec`;
+        default ``{"input": input_of(policy)}``. Name one ``"input"`` to get the paper's "both".
+    :param forward: how to run the policy on an observation batch; default ``policy(obs)``.
+    :param rnd: also train an RND baseline on every tap.
+    :param estimator_kwargs: keyword arguments of every :class:`ReliabilityEstimator`.
+    :param rnd_kwargs: keyword arguments of every :class:`RNDEstimator`.
+    :param example: an observation batch used once to read the feature sizes; default two sampler draws.
+    :param seed: seeds the estimators (``seed + i``) and the sampler's generator.
+    """
+
+    def __init__(
+        self,
+        policy: nn.Module,
+        sampler: Sampler | Callable[[int, torch.Generator], torch.Tensor] | Any,
+        taps: Mapping[str, nn.Module | TapSpec] | None = None,
+        *,
+        forward: Callable[[torch.Tensor], Any] | None = None,
+        rnd: bool = True,
+        estimator_kwargs: Mapping[str, Any] | None = None,
+        rnd_kwargs: Mapping[str, Any] | None = None,
+        example: torch.Tensor | None = None,
+        seed: int = 0,
+    ) -> None:
+        super().__init__()
+        if not isinstance(policy, nn.Module):
+            raise TypeError(f"policy must be an nn.Module, got {type(policy).__name__}")
+        if BOTH in (taps or {}):
+            raise ValueError(f"{BOTH!r} is reserved for the mean over taps; name the tap otherwise")
+        object.__setattr__(self, "policy", policy)  # not a submodule, on purpose
+        self._forward = forward if forward is not None else policy
+        self.sampler = as_sampler(sampler)
+        self.seed = int(seed)
+        self.generator = torch.Generator().manual_seed(self.seed)
+        self.taps = TapSet(taps if taps is not None else {"input": input_of(policy)}).attach()
+        try:
+            probe = example if example is not None else draw(self.sampler, 2, torch.Generator().manual_seed(self.seed))
+            with torch.no_grad(), self._eval_mode():
+                _, feats = self._run(self._to_policy(probe))
+        except BaseException:
+            self.taps.detach()
+            raise
+        self.feature_sizes = {name: int(_flatten(f).shape[-1]) for name, f in feats.items()}
+        ekw, rkw = dict(estimator_kwargs or {}), dict(rnd_kwargs or {})
+        self.reliability = nn.ModuleDict()
+        self.rnd = nn.ModuleDict()
+        for i, (name, size) in enumerate(self.feature_sizes.items()):
+            self.reliability[name] = ReliabilityEstimator(size, **{"seed": self.seed + i, **ekw})
+            if rnd:
+                self.rnd[name] = RNDEstimator(size, **{"seed": self.seed + 1000 + i, **rkw})
+        self.to(feats[next(iter(feats))].device)
+
+    # -- plumbing ----------------------------------------------------------------
+    @contextlib.contextmanager
+    def _eval_mode(self) -> Iterator[None]:
+        was = [(m, m.training) for m in self.policy.modules()]
+        self.policy.eval()
+        try:
+            yield
+        finally:
+            for m, mode in was:
+                m.training = mode
+
+    def _to_policy(self, obs: torch.Tensor) -> torch.Tensor:
+        p = next(self.policy.parameters(), None)
+        return obs.to(p.device) if p is not None and isinstance(obs, torch.Tensor) else obs
+
+    def _run(self, obs: Any) -> tuple[Any, dict[str, torch.Tensor]]:
+        if isinstance(obs, torch.Tensor) and obs.is_floating_point() and not bool(torch.isfinite(obs).all()):
+            raise ReliabilityInputError("observations contain NaN or inf; scores are undefined there")
+        with self.taps.capture() as feats:
+            out = self._forward(obs)
+        return out, feats
+
+    @contextlib.contextmanager
+    def capture(self) -> Iterator[dict[str, torch.Tensor]]:
+        """Arm the taps around a forward pass run elsewhere (e.g. ``model.predict``)."""
+        with self.taps.capture() as feats:
+            yield feats
+
+    def detach(self) -> None:
+        """Remove every hook from the policy."""
+        self.taps.detach()
+
+    # -- scoring -----------------------------------------------------------------
+    @torch.no_grad()
+    def score_features(self, features: Mapping[str, torch.Tensor]) -> MonitorOutput:
+        """Scores of captured features (see :meth:`capture`); ``output`` is ``None``."""
+        rel = {n: self.reliability[n].reliability(_flatten(features[n])) for n in self.feature_sizes}
+        unc = {n: self.rnd[n].uncertainty(_flatten(features[n])) for n in self.rnd}
+        return MonitorOutput(None, _with_both(rel), _with_both(unc))
+
+    def score(self, obs: Any) -> MonitorOutput:
+        """Run the policy once on ``obs`` and score every tap from that one pass.
+
+        :param obs: an observation batch as the policy takes it.
+        :return: the policy output with reliability (and RND uncertainty) per tap and ``"both"``.
+        """
+        with torch.no_grad():
+            out, feats = self._run(self._to_policy(torch.as_tensor(obs) if not isinstance(obs, torch.Tensor) else obs))
+        scores = self.score_features(feats)
+        scores.output = out
+        return scores
+
+    # -- training ----------------------------------------------------------------
+    def features(self, obs: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Tap features of ``obs`` from the policy's current weights (eval mode, no grad)."""
+        with torch.no_grad(), self._eval_mode():
+            return {k: _flatten(v) for k, v in self._run(self._to_policy(obs))[1].items()}
+
+    def update(self, obs: torch.Tensor, irrelevant: torch.Tensor | None = None) -> dict[str, float]:
+        """One update of every estimator from a batch of trained observations.
+
+        Trained features come from ``obs``, irrelevant ones from as many sampler draws
+        (or ``irrelevant``) passed through the same policy, in one forward pass.
+
+        :return: ``{"reliability/<tap>/<term>": float, "rnd/<tap>/loss": float}``.
+        """
+        obs = torch.as_tensor(obs) if not isinstance(obs, torch.Tensor) else obs
+        if obs.dim() == 0 or obs.shape[0] == 0:
+            raise ReliabilityInputError(f"update needs a non-empty batch of observations, got shape {tuple(obs.shape)}")
+        if irrelevant is None:
+            irrelevant = draw(self.sampler, obs.shape[0], self.generator)
+        irrelevant = irrelevant.to(device=obs.device, dtype=obs.dtype) if obs.is_floating_point() else irrelevant
+        n = obs.shape[0]
+        feats = self.features(torch.cat([obs, irrelevant]))
+        logs: dict[str, float] = {}
+        for name, est in self.reliability.items():
+            f = feats[name]
+            for term, value in est.update(f[:n], f[n:]).items():
+                logs[f"reliability/{name}/{term}"] = value
+        for name, est in self.rnd.items():
+            logs[f"rnd/{name}/loss"] = est.update(feats[name][:n])["loss"]
+        return logs
+
+    def config_dict(self) -> dict[str, Any]:
+        """What a checkpoint manifest records about this monitor."""
+        return {
+            "taps": {n: {"module": type(t.spec.module).__name__, "point": t.spec.point} for n, t in self.taps.taps.items()},
+            "feature_sizes": dict(self.feature_sizes),
+            "seed": self.seed,
+            "reliability": {n: e.config for n, e in self.reliability.items()},
+            "rnd": {n: e.config for n, e in self.rnd.items()},
+        }

@@ -1,0 +1,70 @@
+"""Small network builders and seeded construction shared by the estimators."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import TypeVar
+
+import torch
+from torch import nn
+
+T = TypeVar("T")
+
+#: Activations a default MLP may use, by name (names travel in checkpoint manifests).
+ACTIVATIONS: dict[str, type[nn.Module]] = {
+    "softsign": nn.Softsign,
+    "relu": nn.ReLU,
+    "tanh": nn.Tanh,
+    "elu": nn.ELU,
+}
+
+
+def mlp(in_features: int, hidden: Sequence[int], out_features: int, activation: str = "softsign") -> nn.Sequential:
+    """Fully connected network: ``Linear -> activation`` per hidden size, then a linear output.
+
+    The paper's estimators use softsign hidden layers and a linear output (Sec. 4.1).
+
+    :param in_features: input width.
+    :param hidden: hidden layer widths (may be empty: a single linear map).
+    :param out_features: output width.
+    :param activation: a key of :data:`ACTIVATIONS`.
+    :return: the network.
+    """
+    if activation not in ACTIVATIONS:
+        raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, got {activation!r}")
+    sizes = [int(in_features), *map(int, hidden)]
+    if any(s <= 0 for s in [*sizes, int(out_features)]):
+        raise ValueError(f"layer sizes must be positive, got in={in_features}, hidden={list(hidden)}, out={out_features}")
+    layers: list[nn.Module] = []
+    for a, b in zip(sizes[:-1], sizes[1:]):
+        layers += [nn.Linear(a, b), ACTIVATIONS[activation]()]
+    layers.append(nn.Linear(sizes[-1], int(out_features)))
+    return nn.Sequential(*layers)
+
+
+def resolve_seed(seed: int | None) -> int:
+    """Return ``seed``, or draw one from torch's global generator when it is ``None``."""
+    if seed is None:
+        return int(torch.randint(0, 2**31 - 1, (1,)).item())
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        raise ValueError(f"seed must be a non-negative int or None, got {seed!r}")
+    return seed
+
+
+def seeded(seed: int, build: Callable[[], T]) -> T:
+    """Run ``build()`` with torch's CPU generator seeded by ``seed``, then restore it.
+
+    The global random stream is left exactly as it was, so constructing an estimator
+    never changes what an agent created before or after it will sample.
+    """
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return build()
+
+
+def first_parameter(module: nn.Module, what: str) -> torch.nn.Parameter:
+    """The first parameter of ``module``; a network without any cannot be trained."""
+    try:
+        return next(module.parameters())
+    except StopIteration:
+        raise ValueError(f"{what} has no parameters; it cannot be trained") from None

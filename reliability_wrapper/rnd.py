@@ -1,0 +1,124 @@
+"""Random network distillation (Burda et al. 2018) as an uncertainty baseline (paper Sec. 4.1).
+
+Sign convention: **uncertainty is larger for less known states** and is unbounded
+above (its range depends on the random initialisation, which is the paper's point).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from torch import nn
+
+from ._validation import as_batch
+from .networks import first_parameter, mlp, resolve_seed, seeded
+
+
+def rnd_error(target_out: torch.Tensor, predictor_out: torch.Tensor) -> torch.Tensor:
+    """Mean squared prediction error per row, as ``torchrl``'s ``RNDTransform`` computes it."""
+    return (predictor_out - target_out).pow(2).flatten(1).mean(dim=1)
+
+
+class RNDEstimator(nn.Module):
+    """RND uncertainty: a frozen random target and a predictor trained to match it.
+
+    ``uncertainty(x)`` is the mean squared error between predictor and target,
+    **higher = less known**. Target and predictor are initialised independently
+    (unlike :class:`~reliability_wrapper.ReliabilityEstimator`), so the untrained
+    uncertainty is neither zero nor the same from seed to seed.
+
+    :param in_features: width of the states (or features) to score.
+    :param hidden: hidden widths of the default MLPs (softsign hidden layers, linear output).
+    :param out_features: embedding width.
+    :param target: optional user network for the target (used as given, frozen).
+    :param predictor: optional user network for the predictor (used as given).
+    :param lr: Adam learning rate of the predictor.
+    :param activation: hidden activation of the default MLPs.
+    :param seed: seed of the default networks' initialisation; ``None`` draws one.
+    """
+
+    def __init__(
+        self,
+        in_features: int,
+        hidden: Sequence[int] = (64, 64),
+        out_features: int = 8,
+        *,
+        target: nn.Module | None = None,
+        predictor: nn.Module | None = None,
+        lr: float = 1e-3,
+        activation: str = "softsign",
+        seed: int | None = None,
+    ) -> None:
+        super().__init__()
+        if not (isinstance(in_features, int) and in_features > 0):
+            raise ValueError(f"in_features must be a positive int, got {in_features!r}")
+        if lr <= 0:
+            raise ValueError(f"lr must be > 0, got {lr}")
+        self.seed = resolve_seed(seed)
+        custom = target is not None or predictor is not None
+        if (target is None) != (predictor is None):
+            raise ValueError("pass both target and predictor, or neither")
+        if target is None:
+            target, predictor = seeded(
+                self.seed,
+                lambda: (mlp(in_features, hidden, out_features, activation), mlp(in_features, hidden, out_features, activation)),
+            )
+        self.target = target
+        self.predictor = predictor
+        first_parameter(self.predictor, "predictor")
+        self.target.requires_grad_(False)
+        self.in_features = in_features
+        self.config: dict[str, Any] = {
+            "in_features": in_features,
+            "hidden": [int(h) for h in hidden],
+            "out_features": int(out_features),
+            "lr": float(lr),
+            "activation": activation,
+            "seed": self.seed,
+            "custom_network": type(target).__name__ if custom else None,
+        }
+        self.register_buffer("updates_", torch.zeros((), dtype=torch.int64))
+        self.optimizer = torch.optim.Adam(self.predictor.parameters(), lr=lr)
+
+    @property
+    def device(self) -> torch.device:
+        return first_parameter(self.predictor, "predictor").device
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return first_parameter(self.predictor, "predictor").dtype
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Uncertainty of a validated ``(batch, in_features)`` tensor, differentiable."""
+        return rnd_error(self.target(x), self.predictor(x))
+
+    @torch.no_grad()
+    def uncertainty(self, x: Any) -> torch.Tensor:
+        """Uncertainty per row, higher = less known; finite (saturates at float max on overflow).
+
+        :param x: ``(batch, in_features)`` floating tensor on this estimator's device.
+        :return: ``(batch,)`` tensor.
+        """
+        x = as_batch(x, features=self.in_features, dtype=self.dtype, device=self.device)
+        err = self(x)
+        big = torch.finfo(err.dtype).max
+        return torch.nan_to_num(err, nan=big, posinf=big)
+
+    def loss(self, trained: Any) -> dict[str, torch.Tensor]:
+        """The predictor's distillation loss on trained states: ``{"loss"}``."""
+        trained = as_batch(trained, features=self.in_features, dtype=self.dtype, device=self.device, name="trained")
+        return {"loss": self(trained).mean()}
+
+    def update(self, trained: Any) -> dict[str, float]:
+        """Take one Adam step on the predictor; the target never changes.
+
+        :return: the loss as a float.
+        """
+        terms = self.loss(trained)
+        self.optimizer.zero_grad(set_to_none=True)
+        terms["loss"].backward()
+        self.optimizer.step()
+        self.updates_ += 1
+        return {k: float(v.detach()) for k, v in terms.items()}

@@ -1,0 +1,150 @@
+"""Generators of irrelevant states for the forget loss (Eq. 16).
+
+A sampler is any callable ``sampler(n, generator) -> Tensor`` of shape
+``(n, *obs_shape)`` that draws only from the given ``torch.Generator``. The choice
+decides the estimator's quality (NOTES.md): prefer states the system could
+physically be in over uniform noise in the observation box; the point-mass task
+ships one in ``reliability_wrapper.envs``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+import torch
+
+
+@runtime_checkable
+class Sampler(Protocol):
+    """``sampler(n, generator)`` returns ``n`` irrelevant observations."""
+
+    def __call__(self, n: int, generator: torch.Generator) -> torch.Tensor: ...
+
+
+def _as_float_tensor(x: Any, what: str) -> torch.Tensor:
+    t = torch.as_tensor(np.asarray(x, dtype=np.float64) if not isinstance(x, torch.Tensor) else x)
+    t = t.to(torch.float64)
+    if not bool(torch.isfinite(t).all()):
+        raise ValueError(f"{what} must be finite, got {t.tolist() if t.numel() <= 8 else 'non-finite values'}")
+    return t
+
+
+class BoxSampler:
+    """Uniform states in the box ``[low, high]`` (element-wise).
+
+    :param low: lower bounds, broadcastable to ``shape``.
+    :param high: upper bounds, broadcastable to ``shape``.
+    :param shape: observation shape; defaults to the broadcast shape of ``low`` and ``high``.
+    :param dtype: dtype of the samples.
+    """
+
+    def __init__(self, low: Any, high: Any, shape: Sequence[int] | None = None, dtype: torch.dtype = torch.float32) -> None:
+        lo, hi = _as_float_tensor(low, "low"), _as_float_tensor(high, "high")
+        shape = tuple(shape) if shape is not None else torch.broadcast_shapes(lo.shape, hi.shape)
+        self.low = lo.expand(shape).clone()
+        self.high = hi.expand(shape).clone()
+        if bool((self.high < self.low).any()):
+            raise ValueError("high must be >= low everywhere")
+        self.shape = tuple(shape)
+        self.dtype = dtype
+
+    @classmethod
+    def from_space(cls, space: Any, dtype: torch.dtype = torch.float32) -> BoxSampler:
+        """Read bounds from a gymnasium ``Box`` (duck-typed: ``low``, ``high``, ``shape``).
+
+        :raises ValueError: if a bound is infinite (a uniform sampler needs a finite box).
+        """
+        try:
+            low, high, shape = np.asarray(space.low), np.asarray(space.high), tuple(space.shape)
+        except AttributeError as exc:
+            raise TypeError(f"expected a Box-like space with low, high and shape, got {type(space).__name__}") from exc
+        if not (np.isfinite(low).all() and np.isfinite(high).all()):
+            raise ValueError(
+                "the space has infinite bounds; give finite low/high to BoxSampler, or use GaussianSampler.fit(data)"
+            )
+        return cls(low, high, shape, dtype)
+
+    def __call__(self, n: int, generator: torch.Generator) -> torch.Tensor:
+        u = torch.rand((n, *self.shape), generator=generator, dtype=torch.float64)
+        return (self.low + u * (self.high - self.low)).to(self.dtype)
+
+    def __repr__(self) -> str:
+        return f"BoxSampler(shape={self.shape})"
+
+
+class GaussianSampler:
+    """Gaussian states around data statistics, widened: ``mean + widen * std * N(0, 1)``.
+
+    :param mean: per-feature mean.
+    :param std: per-feature standard deviation (>= 0).
+    :param widen: factor on the standard deviation (> 1 reaches beyond the data).
+    """
+
+    def __init__(self, mean: Any, std: Any, widen: float = 3.0, dtype: torch.dtype = torch.float32) -> None:
+        self.mean = _as_float_tensor(mean, "mean")
+        self.std = _as_float_tensor(std, "std").expand(self.mean.shape).clone()
+        if bool((self.std < 0).any()):
+            raise ValueError("std must be >= 0")
+        if widen <= 0:
+            raise ValueError(f"widen must be > 0, got {widen}")
+        self.widen = float(widen)
+        self.dtype = dtype
+
+    @classmethod
+    def fit(cls, data: Any, widen: float = 3.0, min_std: float = 1e-3) -> GaussianSampler:
+        """Statistics from a ``(n, *obs_shape)`` batch of trained observations."""
+        x = _as_float_tensor(data, "data")
+        if x.dim() < 2 or x.shape[0] < 2:
+            raise ValueError(f"fit needs a batch of at least 2 observations, got shape {tuple(x.shape)}")
+        return cls(x.mean(0), x.std(0).clamp_min(min_std), widen)
+
+    def __call__(self, n: int, generator: torch.Generator) -> torch.Tensor:
+        z = torch.randn((n, *self.mean.shape), generator=generator, dtype=torch.float64)
+        return (self.mean + self.widen * self.std * z).to(self.dtype)
+
+    def __repr__(self) -> str:
+        return f"GaussianSampler(shape={tuple(self.mean.shape)}, widen={self.widen})"
+
+
+class MixtureSampler:
+    """Draw each row from one of several samplers, with the given weights."""
+
+    def __init__(self, samplers: Sequence[Sampler], weights: Sequence[float] | None = None) -> None:
+        if not samplers:
+            raise ValueError("MixtureSampler needs at least one sampler")
+        w = torch.tensor(weights if weights is not None else [1.0] * len(samplers), dtype=torch.float64)
+        if w.shape != (len(samplers),) or bool((w < 0).any()) or float(w.sum()) <= 0:
+            raise ValueError(f"weights must be {len(samplers)} non-negative numbers with a positive sum, got {weights}")
+        self.samplers = list(samplers)
+        self.weights = w / w.sum()
+
+    def __call__(self, n: int, generator: torch.Generator) -> torch.Tensor:
+        which = torch.multinomial(self.weights, n, replacement=True, generator=generator)
+        parts = [s(n, generator) for s in self.samplers]
+        out = parts[0].clone()
+        for i, part in enumerate(parts[1:], start=1):
+            out[which == i] = part[which == i].to(out.dtype)
+        return out
+
+
+def as_sampler(sampler: Sampler | Callable[[int, torch.Generator], torch.Tensor] | Any) -> Sampler:
+    """Accept a sampler, any ``(n, generator) -> Tensor`` callable, or a Box-like space."""
+    if hasattr(sampler, "low") and hasattr(sampler, "high") and not callable(sampler):
+        return BoxSampler.from_space(sampler)
+    if not callable(sampler):
+        raise TypeError(f"sampler must be callable as sampler(n, generator), got {type(sampler).__name__}")
+    return sampler
+
+
+def draw(sampler: Sampler, n: int, generator: torch.Generator) -> torch.Tensor:
+    """Call ``sampler`` and check what it returned."""
+    x = sampler(n, generator)
+    if not isinstance(x, torch.Tensor):
+        x = torch.as_tensor(np.asarray(x))
+    if x.dim() == 0 or x.shape[0] != n:
+        raise ValueError(f"sampler {sampler!r} returned shape {tuple(x.shape)}, expected ({n}, ...)")
+    if not x.is_floating_point():
+        raise ValueError(f"sampler {sampler!r} returned dtype {x.dtype}; it must return floating-point states")
+    return x

@@ -1,0 +1,124 @@
+"""Act, state by state, with the most reliable of N policies (paper Sec. 6).
+
+Rule for ties and NaN, applied per row:
+
+- the policy with the highest criterion value is chosen;
+- on a tie the policy listed first wins (list your preferred policy first);
+- NaN ranks below every number; if every policy's value is NaN the first is chosen.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+from .monitor import BOTH, MonitorOutput, ReliabilityMonitor
+
+#: ``criterion(outputs) -> (batch, N)``: a higher value means "act with this policy".
+Criterion = Callable[[Sequence[MonitorOutput]], torch.Tensor]
+
+
+def greedy(output: Any) -> torch.Tensor:
+    """Discrete greedy action: ``argmax`` over the last dimension (Q-values or logits)."""
+    return output.argmax(dim=-1)
+
+
+def by_reliability(key: str = BOTH) -> Criterion:
+    """Choose the policy whose reliability at tap ``key`` is highest (the paper's rule)."""
+
+    def criterion(outputs: Sequence[MonitorOutput]) -> torch.Tensor:
+        return torch.stack([_pick(o.reliability, key, "reliability") for o in outputs], dim=1)
+
+    return criterion
+
+
+def by_rnd(key: str = BOTH) -> Criterion:
+    """Choose the policy whose RND uncertainty at tap ``key`` is lowest (a baseline)."""
+
+    def criterion(outputs: Sequence[MonitorOutput]) -> torch.Tensor:
+        return -torch.stack([_pick(o.uncertainty, key, "uncertainty") for o in outputs], dim=1)
+
+    return criterion
+
+
+def by_max_q(outputs: Sequence[MonitorOutput]) -> torch.Tensor:
+    """Choose the policy whose greedy Q-value is highest (a baseline for Q-networks)."""
+    return torch.stack([o.output.max(dim=-1).values for o in outputs], dim=1)
+
+
+def _pick(scores: dict[str, torch.Tensor], key: str, kind: str) -> torch.Tensor:
+    if key not in scores:
+        raise KeyError(f"no {kind} score named {key!r}; available: {sorted(scores)}")
+    return scores[key]
+
+
+def choose(values: torch.Tensor) -> torch.Tensor:
+    """Index of the best column per row, with the module's tie and NaN rule."""
+    if values.dim() != 2 or values.shape[1] == 0:
+        raise ValueError(f"expected (batch, N>0) criterion values, got shape {tuple(values.shape)}")
+    v = values.to(torch.float64)
+    v = torch.where(torch.isnan(v), torch.full_like(v, -torch.inf), v)
+    # torch.argmax returns the first maximal index; an all -inf row thus gives 0.
+    return v.argmax(dim=1)
+
+
+@dataclass
+class SwitchOutput:
+    """:ivar action: ``(batch, ...)`` chosen actions. :ivar index: ``(batch,)`` chosen policy.
+    :ivar values: ``(batch, N)`` criterion values (reliabilities for the default rule).
+    :ivar outputs: each policy's :class:`MonitorOutput`."""
+
+    action: torch.Tensor
+    index: torch.Tensor
+    values: torch.Tensor
+    outputs: list[MonitorOutput]
+
+
+class ReliabilitySwitch:
+    """Per state, act with the policy whose reliability is highest.
+
+    :param monitors: one monitor per policy (each scores its own policy's taps).
+    :param criterion: how to rank policies; default :func:`by_reliability` at ``"both"``
+        (or at the only tap when a monitor has one).
+    :param act: maps a policy output to actions; default :func:`greedy` (argmax).
+    """
+
+    def __init__(
+        self,
+        monitors: Sequence[ReliabilityMonitor],
+        criterion: Criterion | None = None,
+        act: Callable[[Any], torch.Tensor] = greedy,
+    ) -> None:
+        monitors = list(monitors)
+        if not monitors:
+            raise ValueError("ReliabilitySwitch needs at least one monitored policy")
+        if not all(isinstance(m, ReliabilityMonitor) for m in monitors):
+            raise TypeError("every policy must be wrapped in a ReliabilityMonitor")
+        if criterion is None:
+            single = [m for m in monitors if len(m.feature_sizes) == 1]
+            keys = {next(iter(m.feature_sizes)) for m in single}
+            if single and (len(single) != len(monitors) or len(keys) != 1):
+                raise ValueError("monitors differ in their taps; pass criterion=by_reliability(<tap>)")
+            criterion = by_reliability(keys.pop() if single else BOTH)
+        self.monitors = monitors
+        self.criterion = criterion
+        self.act = act
+
+    def __len__(self) -> int:
+        return len(self.monitors)
+
+    def __call__(self, obs: Any) -> SwitchOutput:
+        """Score ``obs`` with every policy and take each row's action from the chosen one.
+
+        :param obs: ``(batch, ...)`` observations.
+        :return: actions, chosen indices, the ``(batch, N)`` values and every policy's scores.
+        """
+        outputs = [m.score(obs) for m in self.monitors]
+        values = self.criterion(outputs)
+        index = choose(values)
+        actions = torch.stack([torch.as_tensor(self.act(o.output)) for o in outputs])  # (N, batch, ...)
+        rows = torch.arange(actions.shape[1], device=actions.device)
+        return SwitchOutput(actions[index.to(actions.device), rows], index, values, outputs)

@@ -1,0 +1,198 @@
+"""Forward hooks that read a module's input or output, only while asked to.
+
+A tap never changes what the policy computes (its hooks return ``None``) and
+captures nothing unless a :meth:`TapSet.capture` block is open, so an agent's
+own training passes and target-network passes run through it untouched.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import torch
+from torch import nn
+from torch.utils.hooks import RemovableHandle
+
+Point = Literal["input", "output"]
+
+
+class TapError(RuntimeError):
+    """A tap that captured nothing, captured twice, or captured something other than a tensor."""
+
+
+@dataclass(frozen=True)
+class TapSpec:
+    """Where to read: the ``point`` ("input" or "output") of ``module``.
+
+    :param module: the layer to watch, passed as the module object.
+    :param point: read the module's first positional input or its output.
+    :param select: optional function picking the tensor out of a tuple/dict input or output.
+    """
+
+    module: nn.Module
+    point: Point = "output"
+    select: Callable[[Any], torch.Tensor] | None = None
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.module, nn.Module):
+            raise TypeError(f"a tap needs an nn.Module, got {type(self.module).__name__}")
+        if self.point not in ("input", "output"):
+            raise ValueError(f"point must be 'input' or 'output', got {self.point!r}")
+
+
+def input_of(module: nn.Module, select: Callable[[Any], torch.Tensor] | None = None) -> TapSpec:
+    """Tap the first positional input of ``module``."""
+    return TapSpec(module, "input", select)
+
+
+def output_of(module: nn.Module, select: Callable[[Any], torch.Tensor] | None = None) -> TapSpec:
+    """Tap the output of ``module``."""
+    return TapSpec(module, "output", select)
+
+
+def as_spec(where: nn.Module | TapSpec) -> TapSpec:
+    """A bare module means its output."""
+    return where if isinstance(where, TapSpec) else output_of(where)
+
+
+class Tap:
+    """One hook on one module. Counts ``calls`` (every forward) and ``captures`` (armed ones)."""
+
+    def __init__(self, name: str, spec: TapSpec) -> None:
+        self.name = name
+        self.spec = spec
+        self.calls = 0
+        self.captures = 0
+        self._handle: RemovableHandle | None = None
+        self._armed = False
+        self._value: torch.Tensor | None = None
+        self._fired = 0
+
+    @property
+    def attached(self) -> bool:
+        return self._handle is not None
+
+    def attach(self) -> None:
+        if self._handle is not None:
+            return
+        if self.spec.point == "input":
+            self._handle = self.spec.module.register_forward_pre_hook(self._pre_hook, with_kwargs=True)
+        else:
+            self._handle = self.spec.module.register_forward_hook(self._post_hook)
+
+    def detach(self) -> None:
+        if self._handle is not None:
+            self._handle.remove()
+            self._handle = None
+
+    def _pre_hook(self, module: nn.Module, args: tuple[Any, ...], kwargs: dict[str, Any]) -> None:
+        self.calls += 1
+        if self._armed:
+            self._store(args[0] if args else next(iter(kwargs.values()), None))
+
+    def _post_hook(self, module: nn.Module, args: tuple[Any, ...], output: Any) -> None:
+        self.calls += 1
+        if self._armed:
+            self._store(output)
+
+    def _store(self, value: Any) -> None:
+        if self.spec.select is not None:
+            value = self.spec.select(value)
+        if not isinstance(value, torch.Tensor):
+            raise TapError(
+                f"tap {self.name!r} read a {type(value).__name__} at the {self.spec.point} of "
+                f"{type(self.spec.module).__name__}, not a tensor; pass select= to pick the tensor"
+            )
+        self._fired += 1
+        self.captures += 1
+        # Clone: a later in-place op of the policy (ReLU(inplace=True)) must not alter it.
+        self._value = value.detach().clone()
+
+    def _arm(self) -> None:
+        self._armed, self._value, self._fired = True, None, 0
+
+    def _disarm(self) -> torch.Tensor | None:
+        self._armed = False
+        value, self._value = self._value, None
+        return value
+
+
+class TapSet:
+    """Named taps attached together; usable as a context manager (detached on exit, also on error).
+
+    :param taps: name -> module (its output) or :class:`TapSpec`.
+    """
+
+    def __init__(self, taps: Mapping[str, nn.Module | TapSpec]) -> None:
+        if not taps:
+            raise ValueError("at least one tap is needed")
+        self.taps = {str(name): Tap(str(name), as_spec(where)) for name, where in taps.items()}
+        self._capturing = False
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.taps)
+
+    def __len__(self) -> int:
+        return len(self.taps)
+
+    def __getitem__(self, name: str) -> Tap:
+        return self.taps[name]
+
+    @property
+    def attached(self) -> bool:
+        return all(t.attached for t in self.taps.values())
+
+    def attach(self) -> TapSet:
+        try:
+            for tap in self.taps.values():
+                tap.attach()
+        except BaseException:
+            self.detach()
+            raise
+        return self
+
+    def detach(self) -> None:
+        for tap in self.taps.values():
+            tap.detach()
+
+    def __enter__(self) -> TapSet:
+        return self.attach()
+
+    def __exit__(self, *exc: object) -> None:
+        self.detach()
+
+    @contextlib.contextmanager
+    def capture(self) -> Iterator[dict[str, torch.Tensor]]:
+        """Arm every tap for one forward pass; the dict is filled when the block ends.
+
+        :raises TapError: if a tap did not fire, or fired more than once, inside the block.
+        """
+        if not self.attached:
+            raise TapError("taps are not attached; call attach() or use the TapSet as a context manager")
+        if self._capturing:
+            raise TapError("a capture is already open on these taps; captures do not nest")
+        out: dict[str, torch.Tensor] = {}
+        self._capturing = True
+        for tap in self.taps.values():
+            tap._arm()
+        ok = False
+        try:
+            yield out
+            ok = True
+        finally:
+            fired = {name: tap._fired for name, tap in self.taps.items()}
+            values = {name: tap._disarm() for name, tap in self.taps.items()}
+            self._capturing = False
+        if ok:
+            for name, n in fired.items():
+                if n == 0:
+                    raise TapError(
+                        f"tap {name!r} did not fire: is {type(self.taps[name].spec.module).__name__} "
+                        "called by the forward pass inside the capture block?"
+                    )
+                if n > 1:
+                    raise TapError(f"tap {name!r} fired {n} times in one capture; capture one forward pass at a time")
+            out.update({k: v for k, v in values.items() if v is not None})
