@@ -16,6 +16,7 @@ from torch import nn
 
 from ._validation import ReliabilityInputError
 from .estimator import ReliabilityEstimator
+from .fused import FusedScorer, fused_update
 from .rnd import RNDEstimator
 from .samplers import Sampler, as_sampler, draw
 from .taps import TapSet, TapSpec, input_of
@@ -71,6 +72,9 @@ class ReliabilityMonitor(nn.Module):
     :param rnd_kwargs: keyword arguments of every :class:`RNDEstimator`.
     :param example: an observation batch used once to read the feature sizes; default two sampler draws.
     :param seed: seeds the estimators (``seed + i``) and the sampler's generator.
+    :param fused: score all estimators in stacked passes and train each reliability estimator
+        in one pass over trained + irrelevant rows (:mod:`~reliability_wrapper.fused`); the
+        unfused path is the reference implementation. A plain attribute: set it to switch.
     """
 
     def __init__(
@@ -85,14 +89,16 @@ class ReliabilityMonitor(nn.Module):
         rnd_kwargs: Mapping[str, Any] | None = None,
         example: torch.Tensor | None = None,
         seed: int = 0,
+        fused: bool = True,
     ) -> None:
         super().__init__()
         if not isinstance(policy, nn.Module):
             raise TypeError(f"policy must be an nn.Module, got {type(policy).__name__}")
         if BOTH in (taps or {}):
             raise ValueError(f"{BOTH!r} is reserved for the mean over taps; name the tap otherwise")
-        object.__setattr__(self, "policy", policy)  # not a submodule, on purpose
-        self._forward = forward if forward is not None else policy
+        # Neither the policy nor its forward is a submodule, on purpose.
+        object.__setattr__(self, "policy", policy)
+        object.__setattr__(self, "_forward", forward if forward is not None else policy)
         self.sampler = as_sampler(sampler)
         self.seed = int(seed)
         self.generator = torch.Generator().manual_seed(self.seed)
@@ -113,6 +119,8 @@ class ReliabilityMonitor(nn.Module):
             if rnd:
                 self.rnd[name] = RNDEstimator(size, **{"seed": self.seed + 1000 + i, **rkw})
         self.to(feats[next(iter(feats))].device)
+        self.fused = bool(fused)
+        self._scorer = FusedScorer(self.reliability, self.rnd)
 
     # -- plumbing ----------------------------------------------------------------
     @contextlib.contextmanager
@@ -150,6 +158,10 @@ class ReliabilityMonitor(nn.Module):
     @torch.no_grad()
     def score_features(self, features: Mapping[str, torch.Tensor]) -> MonitorOutput:
         """Scores of captured features (see :meth:`capture`); ``output`` is ``None``."""
+        if self.fused:
+            scores = self._scorer(features)
+            if scores is not None:  # None: untrained (exact 0 needs the unfused path) or not fusable
+                return MonitorOutput(None, *scores)
         rel = {n: self.reliability[n].reliability(_flatten(features[n])) for n in self.feature_sizes}
         unc = {n: self.rnd[n].uncertainty(_flatten(features[n])) for n in self.rnd}
         return MonitorOutput(None, _with_both(rel), _with_both(unc))
@@ -191,7 +203,7 @@ class ReliabilityMonitor(nn.Module):
         logs: dict[str, float] = {}
         for name, est in self.reliability.items():
             f = feats[name]
-            for term, value in est.update(f[:n], f[n:]).items():
+            for term, value in (fused_update(est, f[:n], f[n:]) if self.fused else est.update(f[:n], f[n:])).items():
                 logs[f"reliability/{name}/{term}"] = value
         for name, est in self.rnd.items():
             logs[f"rnd/{name}/loss"] = est.update(feats[name][:n])["loss"]

@@ -1,0 +1,95 @@
+"""ReliabilitySwitch: per state, the most reliable policy acts; ties and NaN follow the documented rule."""
+
+import pytest
+import torch
+from torch import nn
+
+from reliability_wrapper import BoxSampler, ReliabilityMonitor, ReliabilitySwitch, by_max_q, by_reliability, by_rnd, input_of
+from reliability_wrapper.switch import choose
+
+SAMPLER = BoxSampler([-4.0, -4.0], [4.0, 4.0])
+
+
+class _Const(nn.Module):
+    """A policy whose Q-values prefer one action everywhere."""
+
+    def __init__(self, action: int):
+        super().__init__()
+        self.body = nn.Linear(2, 8)
+        self.head = nn.Linear(8, 3)
+        with torch.no_grad():
+            self.head.weight.zero_()
+            self.head.bias.copy_(torch.eye(3)[action])
+
+    def forward(self, x):
+        return self.head(torch.relu(self.body(x)))
+
+
+def _trained_monitor(action, center, seed):
+    policy = _Const(action)
+    mon = ReliabilityMonitor(policy, SAMPLER, {"input": input_of(policy), "features": policy.body}, seed=seed)
+    g = torch.Generator().manual_seed(seed)
+    for _ in range(300):
+        mon.update(torch.tensor(center) + 0.2 * torch.randn(128, 2, generator=g))
+    return mon
+
+
+@pytest.fixture(scope="module")
+def two():
+    return _trained_monitor(0, [2.0, 2.0], 1), _trained_monitor(2, [-2.0, -2.0], 2)
+
+
+def test_each_region_is_handled_by_the_policy_trained_there(two):
+    switch = ReliabilitySwitch(two)
+    obs = torch.tensor([[2.0, 2.0], [-2.0, -2.0], [2.1, 1.9], [-1.9, -2.2]])
+    out = switch(obs)
+    assert out.index.tolist() == [0, 1, 0, 1]
+    assert out.action.tolist() == [0, 2, 0, 2]
+    assert out.values.shape == (4, 2)
+    assert torch.all((out.values >= 0) & (out.values <= 1))
+    assert torch.equal(out.values[:, 0], two[0].score(obs).reliability["both"])
+
+
+def test_rnd_and_max_q_criteria(two):
+    obs = torch.tensor([[2.0, 2.0], [-2.0, -2.0]])
+    assert ReliabilitySwitch(two, criterion=by_rnd("features"))(obs).index.tolist() == [0, 1]
+    out = ReliabilitySwitch(two, criterion=by_max_q)(obs)
+    q = torch.stack([two[0].score(obs).output.max(-1).values, two[1].score(obs).output.max(-1).values], 1)
+    assert torch.equal(out.index, q.argmax(1))
+    with pytest.raises(KeyError, match="no reliability score named 'nope'"):
+        ReliabilitySwitch(two, criterion=by_reliability("nope"))(obs)
+
+
+def test_tie_goes_to_the_first_listed_nan_ranks_lowest():
+    values = torch.tensor(
+        [
+            [0.5, 0.5, 0.2],
+            [0.1, 0.7, 0.7],
+            [float("nan"), 0.0, float("nan")],
+            [float("nan"), float("nan"), float("nan")],
+            [0.0, 0.0, 0.0],
+            [float("nan"), float("nan"), 0.3],
+        ]
+    )
+    assert choose(values).tolist() == [0, 1, 1, 0, 0, 2]
+    with pytest.raises(ValueError, match="criterion values"):
+        choose(torch.zeros(3))
+
+
+def test_untrained_policies_tie_at_zero_and_the_first_acts():
+    policies = [_Const(1), _Const(2)]
+    mons = [ReliabilityMonitor(p, SAMPLER, seed=i) for i, p in enumerate(policies)]
+    out = ReliabilitySwitch(mons)(torch.randn(5, 2))
+    assert out.index.tolist() == [0] * 5 and out.action.tolist() == [1] * 5
+
+
+def test_bad_construction():
+    with pytest.raises(ValueError, match="at least one"):
+        ReliabilitySwitch([])
+    with pytest.raises(TypeError, match="ReliabilityMonitor"):
+        ReliabilitySwitch([nn.Linear(2, 2)])
+    a = ReliabilityMonitor(_Const(0), SAMPLER)
+    p = _Const(1)
+    b = ReliabilityMonitor(p, SAMPLER, {"input": input_of(p), "features": p.body})
+    with pytest.raises(ValueError, match="differ in their taps"):
+        ReliabilitySwitch([a, b])
