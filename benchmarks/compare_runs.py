@@ -1,0 +1,69 @@
+"""Tabulate reliability against goal-achievement ratio across MLflow runs.
+
+    python benchmarks/compare_runs.py                       # sqlite:///mlflow.db here
+    python benchmarks/compare_runs.py --tracking-uri http://127.0.0.1:5000 --experiment pointmass_full
+
+One row per child run of ``pointmass_full`` (a model or a switching rule): its mean
+reliability AUROC (inside vs outside the arena), RND's, the goal ratio from the ring
+and from the grid, and the goal ratio per bin of start reliability.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+COLUMNS = {
+    "reliability AUROC": "reliability/auroc_inside_vs_outside",
+    "RND AUROC": "rnd/auroc_inside_vs_outside",
+    "goal ratio (ring)": "ring/success_rate",
+    "goal ratio (grid)": "grid/success_rate",
+}
+
+
+def table(tracking_uri: str, experiment: str) -> list[dict[str, object]]:
+    """One dict per child run, oldest parent first."""
+    import mlflow
+
+    mlflow.set_tracking_uri(tracking_uri)
+    runs = mlflow.search_runs(experiment_names=[experiment], output_format="list", order_by=["attributes.start_time ASC"])
+    rows = []
+    for run in runs:
+        if "mlflow.parentRunId" not in run.data.tags:
+            continue
+        m = run.data.metrics
+        name = run.data.tags.get("mlflow.runName", run.info.run_id)
+        rule = name.split("switch_")[-1] if "switch_" in name else None
+        row: dict[str, object] = {"parent": run.data.tags["mlflow.parentRunId"][:8], "run": name}
+        for label, key in COLUMNS.items():
+            if rule and key.endswith("success_rate"):
+                key = f"switch/{rule}/{key}"
+            row[label] = m.get(key, math.nan)
+        bins = sorted(k for k in m if k.startswith("goal_ratio/rel_bin_"))
+        row["goal ratio by start reliability"] = " ".join(f"{k[len('goal_ratio/rel_bin_'):]}:{m[k]:.2f}" for k in bins)
+        rows.append(row)
+    return rows
+
+
+def markdown(rows: list[dict[str, object]]) -> str:
+    if not rows:
+        return "no child runs found\n"
+    head = list(rows[0])
+    out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        out.append("| " + " | ".join(f"{v:.3f}" if isinstance(v, float) else str(v) for v in r.values()) + " |")
+    return "\n".join(out) + "\n"
+
+
+def main(argv: list[str] | None = None) -> str:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--tracking-uri", default="sqlite:///mlflow.db")
+    p.add_argument("--experiment", default="pointmass_full")
+    args = p.parse_args(argv)
+    text = markdown(table(args.tracking_uri, args.experiment))
+    print(text)
+    return text
+
+
+if __name__ == "__main__":
+    main()

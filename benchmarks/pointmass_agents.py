@@ -1,0 +1,233 @@
+"""DQN agents on the point-mass task with their reliability monitors, for the benchmarks.
+
+One function per framework builds the same experiment: a DQN with the paper's
+hyper-parameters (Table 1: batch 1024, learning rate 1e-3, soft target update 0.01,
+Adam, L1 1e-4), monitors on the Q-network's input and last hidden layer trained from
+the replay buffer beside it (never touching the DQN), and a grid roll-out of the
+untrained agent for the "before training" maps.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from reliability_wrapper import ReliabilityMonitor
+from reliability_wrapper.envs import grid_starts
+from reliability_wrapper.evaluation import RolloutResult, rollout
+
+SamplerFn = Callable[[int, torch.Generator], torch.Tensor]
+
+
+@dataclass
+class AgentConfig:
+    """The DQN and its estimators (Table 1 of the paper where it says)."""
+
+    framework: str = "sb3"
+    """sb3 (stable-baselines3 DQN) or torchrl (Collector + DQNLoss + replay buffer)"""
+    full_steps: int = 40_000
+    """environment steps of the full-ring model (measured: goal from the whole ring after 3e4)"""
+    quadrant_steps: int = 30_000
+    """environment steps of each quadrant model (Eq. 19)"""
+    n_envs: int = 8
+    """batched env copies; one DQN gradient step per batched step"""
+    learning_starts: int = 2_000
+    """environment steps before the DQN and the estimators start learning"""
+    buffer_size: int = 200_000
+    """replay buffer size"""
+    batch_size: int = 1024
+    """DQN batch (Table 1)"""
+    learning_rate: float = 1e-3
+    """DQN Adam learning rate (Table 1)"""
+    tau: float = 0.01
+    """soft target update (Table 1)"""
+    l1: float = 1e-4
+    """L1 regularisation of the DQN's weights (Table 1)"""
+    gamma: float = 0.99
+    """discount"""
+    exploration_fraction: float = 0.3
+    """fraction of training over which epsilon decays"""
+    exploration_final_eps: float = 0.05
+    """final epsilon"""
+    net_arch: tuple[int, ...] = (64, 64)
+    """Q-network hidden sizes (ReLU; the paper does not state them)"""
+    estimator_every: int = 8
+    """batched env steps between two estimator updates (about 600 updates for the full model)"""
+    estimator_batch: int = 1024
+    """observations per estimator update (Table 1's batch)"""
+
+
+@dataclass
+class TrainedAgent:
+    """A trained Q-network with its monitors (one per sampler; the first has RND too)."""
+
+    monitors: dict[str, ReliabilityMonitor]
+    untrained: RolloutResult
+    stats: dict[str, float] = field(default_factory=dict)
+    model: Any = None
+
+
+class AdamL1(torch.optim.Adam):
+    """Adam on the loss plus ``l1 * sum |theta|`` (Table 1's L1 regularisation, sub-gradient sign)."""
+
+    def __init__(self, params: Any, l1: float = 1e-4, **kwargs: Any) -> None:
+        super().__init__(params, **kwargs)
+        self.l1 = float(l1)
+
+    @torch.no_grad()
+    def step(self, closure: Any = None) -> Any:
+        if self.l1:
+            for group in self.param_groups:
+                for p in group["params"]:
+                    if p.grad is not None:
+                        p.grad.add_(p.sign(), alpha=self.l1)
+        return super().step(closure)
+
+
+def q_values(output: Any) -> torch.Tensor:
+    """Q-values from a monitor's output: SB3 gives the tensor, TorchRL a TensorDict."""
+    return output if isinstance(output, torch.Tensor) else output["action_value"]
+
+
+def scored_policy(main: ReliabilityMonitor, extra: dict[str, ReliabilityMonitor] | None = None):
+    """Greedy actions of a monitored Q-network, with every score of every monitor."""
+
+    def act(obs: np.ndarray):
+        x = torch.as_tensor(obs)
+        out = main.score(x)
+        q = q_values(out.output)
+        scores = {k: v.numpy() for k, v in out.flat().items()}
+        for name, mon in (extra or {}).items():
+            scores.update({f"sampler_{name}/{k}": v.numpy() for k, v in mon.score(x).flat().items()})
+        return q.argmax(-1).numpy(), scores
+
+    return act
+
+
+def _untrained(monitors: dict[str, ReliabilityMonitor]) -> RolloutResult:
+    names = list(monitors)
+    return rollout(scored_policy(monitors[names[0]], {n: monitors[n] for n in names[1:]}), grid_starts())
+
+
+def _bar(total: int, desc: str):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=desc, unit="step", leave=False, disable=None, mininterval=1.0)
+
+
+def train_sb3(cfg: AgentConfig, seed: int, quadrant: int | None, samplers: dict[str, SamplerFn]) -> TrainedAgent:
+    """Stable-baselines3 DQN with one :class:`ReliabilityCallback` per sampler."""
+    from stable_baselines3 import DQN
+    from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+
+    from reliability_wrapper.envs import make_sb3_vec_env
+    from reliability_wrapper.integrations.sb3 import ReliabilityCallback, make_monitor
+
+    steps = cfg.full_steps if quadrant is None else cfg.quadrant_steps
+    env = make_sb3_vec_env(cfg.n_envs, seed=1000 * seed + 100 * (quadrant or 0), quadrant=quadrant)
+    model = DQN(
+        "MlpPolicy", env, learning_rate=cfg.learning_rate, batch_size=cfg.batch_size, tau=cfg.tau,
+        target_update_interval=cfg.n_envs, gamma=cfg.gamma, train_freq=1, gradient_steps=1,  # soft update every batched step
+        learning_starts=cfg.learning_starts, buffer_size=cfg.buffer_size,
+        exploration_fraction=cfg.exploration_fraction, exploration_final_eps=cfg.exploration_final_eps,
+        policy_kwargs={"net_arch": list(cfg.net_arch), "optimizer_class": AdamL1, "optimizer_kwargs": {"l1": cfg.l1}},
+        seed=seed, device="cpu",
+    )
+    monitors = {name: make_monitor(model, s, rnd=(i == 0), seed=seed) for i, (name, s) in enumerate(samplers.items())}
+    untrained = _untrained(monitors)
+    callbacks = [
+        ReliabilityCallback(m, train_freq=cfg.estimator_every, batch_size=cfg.estimator_batch, learning_starts=cfg.learning_starts)
+        for m in monitors.values()
+    ]
+
+    class Progress(BaseCallback):
+        def _on_training_start(self) -> None:
+            self.bar = _bar(steps, f"DQN seed {seed} " + (f"quadrant {quadrant}" if quadrant else "full ring"))
+
+        def _on_step(self) -> bool:
+            self.bar.update(self.training_env.num_envs)
+            return True
+
+        def _on_training_end(self) -> None:
+            self.bar.close()
+
+    t0 = time.perf_counter()
+    model.learn(steps, callback=CallbackList([*callbacks, Progress()]))
+    stats = {
+        "train/seconds": time.perf_counter() - t0,
+        "train/env_steps": float(model.num_timesteps),
+        "train/dqn_gradient_steps": float(model._n_updates),
+        "train/estimator_updates": float(callbacks[0].updates),
+    }
+    return TrainedAgent(monitors, untrained, stats, model)
+
+
+def train_torchrl(cfg: AgentConfig, seed: int, quadrant: int | None, samplers: dict[str, SamplerFn]) -> TrainedAgent:
+    """TorchRL DQN (``Collector``, ``DQNLoss``, ``SoftUpdate``, a replay buffer) with :class:`ReliabilityLoss`."""
+    from tensordict.nn import TensorDictSequential
+    from torchrl.collectors import Collector
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+    from torchrl.envs import GymWrapper
+    from torchrl.modules import MLP, EGreedyModule, QValueActor
+    from torchrl.objectives import DQNLoss, SoftUpdate
+
+    from reliability_wrapper.envs import PointMassVecEnv
+    from reliability_wrapper.integrations.torchrl import ReliabilityLoss, ReliabilityModule, make_monitor
+
+    steps = cfg.full_steps if quadrant is None else cfg.quadrant_steps
+    torch.manual_seed(seed)
+    env = GymWrapper(PointMassVecEnv(cfg.n_envs, quadrant=quadrant), device="cpu")
+    env.set_seed(1000 * seed + 100 * (quadrant or 0))
+    net = MLP(in_features=env.observation_spec["observation"].shape[-1], out_features=9, num_cells=list(cfg.net_arch))
+    actor = QValueActor(net, in_keys=["observation"], spec=env.action_spec)
+    monitors = {name: make_monitor(actor, s, rnd=(i == 0), seed=seed) for i, (name, s) in enumerate(samplers.items())}
+    untrained = _untrained(monitors)
+    main = monitors[next(iter(monitors))]
+    frames_per_batch = cfg.n_envs
+    greedy = EGreedyModule(env.action_spec, eps_init=1.0, eps_end=cfg.exploration_final_eps,
+                           annealing_num_steps=int(cfg.exploration_fraction * steps))
+    policy = TensorDictSequential(ReliabilityModule(actor, main), greedy)
+    collector = Collector(env, policy, frames_per_batch=frames_per_batch, total_frames=steps, init_random_frames=cfg.learning_starts)
+    buffer = ReplayBuffer(storage=LazyTensorStorage(cfg.buffer_size), batch_size=cfg.batch_size)
+    loss = DQNLoss(actor, action_space=env.action_spec, delay_value=True)
+    loss.make_value_estimator(gamma=cfg.gamma)
+    optim = AdamL1(loss.parameters(), l1=cfg.l1, lr=cfg.learning_rate)
+    target = SoftUpdate(loss, tau=cfg.tau)
+    rel_losses = [ReliabilityLoss(m) for m in monitors.values()]
+    bar = _bar(steps, f"DQN seed {seed} " + (f"quadrant {quadrant}" if quadrant else "full ring"))
+    t0, n_frames, grads, est_updates = time.perf_counter(), 0, 0, 0
+    for i, data in enumerate(collector):
+        buffer.extend(data.reshape(-1))
+        n_frames += data.numel()
+        greedy.step(data.numel())
+        bar.update(data.numel())
+        if n_frames < cfg.learning_starts:
+            continue
+        sample = buffer.sample()
+        out = loss(sample)
+        optim.zero_grad()
+        out["loss"].backward()
+        optim.step()
+        target.step()
+        grads += 1
+        if i % cfg.estimator_every == 0:
+            for rl in rel_losses:
+                rl.update(buffer.sample())
+            est_updates += 1
+    bar.close()
+    collector.shutdown()
+    stats = {
+        "train/seconds": time.perf_counter() - t0,
+        "train/env_steps": float(n_frames),
+        "train/dqn_gradient_steps": float(grads),
+        "train/estimator_updates": float(est_updates),
+    }
+    return TrainedAgent(monitors, untrained, stats, actor)
+
+
+TRAINERS: dict[str, Callable[..., TrainedAgent]] = {"sb3": train_sb3, "torchrl": train_torchrl}

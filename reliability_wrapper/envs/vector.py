@@ -1,0 +1,387 @@
+"""Many copies of the point-mass task stepped at once in numpy.
+
+- :class:`PointMassBatch`: the numpy core (state arrays, one vectorised step, no
+  autoreset); :mod:`reliability_wrapper.evaluation` rolls out from it directly.
+- :class:`PointMassVecEnv`: a :class:`gymnasium.vector.VectorEnv` with autoreset in
+  ``SAME_STEP`` mode (what TorchRL's ``GymWrapper`` accepts), laid out like
+  :class:`gymnasium.vector.SyncVectorEnv`: ``infos["final_obs"]`` and
+  ``infos["final_info"]`` with their ``_``-masks on the steps that end episodes.
+- :func:`make_sb3_vec_env`: an SB3 ``VecEnv`` over it (SB3 is imported only there).
+
+The step uses the functions of :mod:`reliability_wrapper.envs.pointmass`, so its
+numbers equal :class:`~reliability_wrapper.envs.pointmass.PointMassGoalEnv`'s for
+the same starts and actions. Copy ``i`` draws its ring starts from its own
+generator, seeded with ``seed + i`` like ``SyncVectorEnv`` seeds its envs.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from .pointmass import (
+    FRAME_DIM,
+    GOAL_RADIUS,
+    MAX_STEPS,
+    N_ACTIONS,
+    N_FRAMES,
+    OBS_DIM,
+    as_point,
+    check_quadrant,
+    flatten_frames,
+    frame_from_state,
+    goal_distance,
+    initial_frames,
+    is_outside,
+    physics_step,
+    push_frame,
+    ring_starts,
+    speed_of,
+    step_reward,
+)
+
+INFO_KEYS = ("position", "velocity", "distance", "reached", "is_success", "outside")
+
+
+@dataclass
+class BatchStep:
+    """What one :meth:`PointMassBatch.step` returns (arrays over the batch).
+
+    :param obs: float32 observations after the step, ``(B, 20)``.
+    :param reward: rewards, ``(B,)``.
+    :param terminated: goal reached or (with ``terminate_outside``) arena left.
+    :param truncated: step limit hit without termination.
+    :param reached: ``d_{t+1} < 10``.
+    :param distance: ``d_{t+1}``.
+    """
+
+    obs: np.ndarray
+    reward: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    reached: np.ndarray
+    distance: np.ndarray
+
+
+class PointMassBatch:
+    """State of ``num_envs`` copies of the task, stepped together; no autoreset.
+
+    :param num_envs: number of copies.
+    :param terminate_outside: whether leaving the arena terminates (and pays -10).
+    :param max_steps: steps after which a copy is truncated.
+    """
+
+    def __init__(self, num_envs: int, terminate_outside: bool = True, max_steps: int = MAX_STEPS) -> None:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
+        if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
+            raise ValueError(f"max_steps must be a positive int, got {max_steps!r}")
+        self.num_envs = int(num_envs)
+        self.terminate_outside = bool(terminate_outside)
+        self.max_steps = int(max_steps)
+        self.pos = np.zeros((self.num_envs, 2))
+        self.vel = np.zeros((self.num_envs, 2))
+        self.frames = np.zeros((self.num_envs, N_FRAMES, FRAME_DIM))
+        self.steps = np.zeros(self.num_envs, dtype=np.int64)
+        self.reached = np.zeros(self.num_envs, dtype=bool)
+
+    def set_state(self, index: np.ndarray | slice, pos: np.ndarray, vel: np.ndarray | None = None) -> None:
+        """Start new episodes in the copies ``index``.
+
+        :param index: indices (or a slice or boolean mask) of the copies.
+        :param pos: start positions, broadcastable to ``(len(index), 2)``.
+        :param vel: start velocities (zero when ``None``).
+        """
+        self.pos[index] = pos
+        self.vel[index] = 0.0 if vel is None else vel
+        self.frames[index] = initial_frames(frame_from_state(self.pos[index], self.vel[index]))
+        self.steps[index] = 0
+        self.reached[index] = False
+
+    def observations(self) -> np.ndarray:
+        """Current float32 observations, ``(B, 20)`` (a new array)."""
+        return flatten_frames(self.frames)
+
+    def step(self, actions: np.ndarray) -> BatchStep:
+        """Step every copy once.
+
+        :param actions: int array ``(B,)`` in ``0..8`` (not checked here).
+        :return: the step's arrays.
+        """
+        d_before = goal_distance(self.pos)
+        self.pos, self.vel = physics_step(self.pos, self.vel, actions)
+        d_after = goal_distance(self.pos)
+        self.reached = d_after < GOAL_RADIUS
+        left = is_outside(self.pos) & self.terminate_outside
+        reward = step_reward(d_before, d_after, speed_of(self.vel), left)
+        self.frames = push_frame(self.frames, frame_from_state(self.pos, self.vel))
+        self.steps += 1
+        terminated = self.reached | left
+        truncated = ~terminated & (self.steps >= self.max_steps)
+        return BatchStep(self.observations(), reward, terminated, truncated, self.reached.copy(), d_after)
+
+    def info(self) -> dict[str, np.ndarray]:
+        """Info arrays of the current states, keyed as :data:`INFO_KEYS`."""
+        return {
+            "position": self.pos.copy(),
+            "velocity": self.vel.copy(),
+            "distance": goal_distance(self.pos),
+            "reached": self.reached.copy(),
+            "is_success": self.reached.copy(),
+            "outside": is_outside(self.pos),
+        }
+
+
+class PointMassVecEnv(VectorEnv):
+    """Batched :class:`~reliability_wrapper.envs.pointmass.PointMassGoalEnv` (gymnasium vector API).
+
+    Autoreset is ``SAME_STEP``: the observation returned on an ending step is the
+    next episode's first one; the ending observation is in ``infos["final_obs"]``
+    (object array, ``None`` elsewhere) and its info in ``infos["final_info"]``.
+
+    :param num_envs: number of copies.
+    :param quadrant: ``None`` for the whole ring, ``1..4`` for Eq. 19.
+    :param start: a fixed start ``(x, y)`` for every episode instead of the ring.
+    :param terminate_outside: whether leaving the arena ends the episode with -10.
+    :param max_steps: episode length limit.
+    :param render_mode: only ``None`` is supported.
+    """
+
+    metadata: dict[str, Any] = {"render_modes": [], "autoreset_mode": AutoresetMode.SAME_STEP}
+
+    def __init__(
+        self,
+        num_envs: int,
+        *,
+        quadrant: int | None = None,
+        start: Sequence[float] | np.ndarray | None = None,
+        terminate_outside: bool = True,
+        max_steps: int = MAX_STEPS,
+        render_mode: str | None = None,
+    ) -> None:
+        if render_mode is not None:
+            raise ValueError(f"PointMassVecEnv has no render modes, got render_mode={render_mode!r}")
+        self._core = PointMassBatch(num_envs, terminate_outside, max_steps)
+        self.num_envs = self._core.num_envs
+        self.quadrant = check_quadrant(quadrant)
+        self.start = None if start is None else as_point(start, "start")
+        self.terminate_outside = self._core.terminate_outside
+        self.max_steps = self._core.max_steps
+        self.render_mode = None
+        self.metadata = dict(self.metadata)
+        self.autoreset_mode = AutoresetMode.SAME_STEP  # read by TorchRL's GymWrapper
+        self.single_observation_space = spaces.Box(-np.inf, np.inf, shape=(OBS_DIM,), dtype=np.float32)
+        self.single_action_space = spaces.Discrete(N_ACTIONS)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self._rngs: list[np.random.Generator] | None = None
+        self._needs_reset = True
+
+    def reset(
+        self, *, seed: int | Sequence[int | None] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Reset every copy.
+
+        :param seed: ``int`` seeds copy ``i`` with ``seed + i``; a list gives one seed
+            per copy (``None`` keeps that copy's generator); ``None`` keeps them all.
+        :param options: ``{"start": (x, y)}`` for all copies or ``{"starts": (B, 2)}``
+            per copy, this reset only; autoresets draw from the ring (or ``start``).
+        :return: ``(observations, infos)``.
+        """
+        self._seed(seed)
+        opts = dict(options or {})
+        start, starts = opts.pop("start", None), opts.pop("starts", None)
+        if opts:
+            raise ValueError(f"unknown reset options {sorted(opts)}; known: 'start', 'starts'")
+        if start is not None and starts is not None:
+            raise ValueError("give either options['start'] or options['starts'], not both")
+        index = np.arange(self.num_envs)
+        if starts is not None:
+            pos = np.asarray(starts, dtype=np.float64)
+            if pos.shape != (self.num_envs, 2) or not np.all(np.isfinite(pos)):
+                raise ValueError(f"options['starts'] must be finite with shape ({self.num_envs}, 2), got {pos.shape}")
+            self._core.set_state(index, pos)
+        elif start is not None:
+            self._core.set_state(index, as_point(start, "options['start']"))
+        else:
+            self._reset_copies(index)
+        self._needs_reset = False
+        return self._core.observations(), self._with_masks(self._core.info())
+
+    def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        """Step every copy; copies whose episode ends are reset in the same call.
+
+        :param actions: integers in ``0..8``, shape ``(num_envs,)``.
+        :return: ``(observations, rewards, terminations, truncations, infos)``.
+        """
+        if self._needs_reset:
+            raise RuntimeError("call reset() before step()")
+        a = np.asarray(actions)
+        if a.shape != (self.num_envs,) or a.dtype.kind not in "iu":
+            raise ValueError(f"actions must be {self.num_envs} integers, got shape {a.shape} dtype {a.dtype}")
+        if a.size and (a.min() < 0 or a.max() >= N_ACTIONS):
+            raise ValueError(f"actions must lie in [0, {N_ACTIONS - 1}], got min {a.min()} max {a.max()}")
+        out = self._core.step(a)
+        done = out.terminated | out.truncated
+        infos: dict[str, Any] = {}
+        obs = out.obs
+        if done.any():
+            idx = np.flatnonzero(done)
+            final_obs = np.full(self.num_envs, None, dtype=object)
+            for i in idx:
+                final_obs[i] = obs[i].copy()
+            step_info = self._core.info()
+            final_info: dict[str, Any] = {}
+            for key, value in step_info.items():
+                masked = np.zeros_like(value)
+                masked[idx] = value[idx]
+                final_info[key], final_info[f"_{key}"] = masked, done.copy()
+            self._reset_copies(idx)
+            obs = self._core.observations()
+            infos.update({"final_obs": final_obs, "_final_obs": done.copy()})
+            infos.update({"final_info": final_info, "_final_info": done.copy()})
+        infos.update(self._with_masks(self._core.info()))
+        return obs, out.reward, out.terminated, out.truncated, infos
+
+    def _with_masks(self, info: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        out: dict[str, np.ndarray] = {}
+        for key, value in info.items():
+            out[key], out[f"_{key}"] = value, np.ones(self.num_envs, dtype=bool)
+        return out
+
+    def _seed(self, seed: int | Sequence[int | None] | None) -> None:
+        if self._rngs is None:
+            self._rngs = [seeding.np_random()[0] for _ in range(self.num_envs)]
+        if seed is None:
+            return
+        if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
+            self._np_random, self._np_random_seed = seeding.np_random(int(seed))
+            seeds: Sequence[int | None] = [int(seed) + i for i in range(self.num_envs)]
+        else:
+            seeds = list(seed)
+            if len(seeds) != self.num_envs:
+                raise ValueError(f"seed must be an int or {self.num_envs} seeds, got {len(seeds)}")
+        for i, s in enumerate(seeds):
+            if s is not None:
+                self._rngs[i] = seeding.np_random(int(s))[0]
+
+    def _reset_copies(self, idx: np.ndarray) -> None:
+        if self.start is not None:
+            self._core.set_state(idx, self.start)
+            return
+        assert self._rngs is not None
+        pos = np.empty((len(idx), 2))
+        for row, i in enumerate(idx):
+            pos[row] = ring_starts(1, self._rngs[i], self.quadrant)[0]
+        self._core.set_state(idx, pos)
+
+
+@functools.cache
+def _sb3_adapter_class() -> type:
+    try:
+        from stable_baselines3.common.vec_env import VecEnv
+    except ImportError as exc:  # pragma: no cover - depends on the environment
+        raise ImportError("make_sb3_vec_env needs stable-baselines3: pip install 'reliability-wrapper[sb3]'") from exc
+
+    class PointMassSB3VecEnv(VecEnv):
+        """SB3 ``VecEnv`` over :class:`PointMassVecEnv`.
+
+        ``dones = terminated | truncated``; on a done copy the info has
+        ``terminal_observation`` and ``TimeLimit.truncated`` (truncated and not
+        terminated) and describes the ending state; the returned observation is the
+        next episode's first. Attributes are shared by all copies: ``get_attr``
+        returns the vector env's value once per index, ``set_attr`` and
+        ``env_method`` act on the vector env once.
+
+        :param venv: the batched env to adapt.
+        """
+
+        def __init__(self, venv: PointMassVecEnv) -> None:
+            self.venv = venv
+            self._actions: np.ndarray | None = None
+            super().__init__(venv.num_envs, venv.single_observation_space, venv.single_action_space)
+
+        def reset(self) -> np.ndarray:
+            seeds = None if all(s is None for s in self._seeds) else list(self._seeds)
+            obs, info = self.venv.reset(seed=seeds, options=self._venv_options())
+            self.reset_infos = self._per_env(info, np.zeros(self.num_envs, dtype=bool), {})
+            self._reset_seeds()
+            self._reset_options()
+            return obs
+
+        def _venv_options(self) -> dict[str, Any] | None:
+            opts = self._options
+            if not any(opts):
+                return None
+            if all(set(o) == {"start"} for o in opts):
+                return {"starts": np.stack([np.asarray(o["start"], dtype=np.float64) for o in opts])}
+            raise ValueError(f"per-env reset options must each be exactly {{'start': (x, y)}}, got {opts[:2]}...")
+
+        def step_async(self, actions: np.ndarray) -> None:
+            self._actions = np.asarray(actions).reshape(self.num_envs)
+
+        def step_wait(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
+            if self._actions is None:
+                raise RuntimeError("call step_async(actions) before step_wait()")
+            obs, reward, terminated, truncated, info = self.venv.step(self._actions)
+            self._actions = None
+            dones = terminated | truncated
+            infos = self._per_env(info, dones, info.get("final_info", {}))
+            for i in np.flatnonzero(dones):
+                infos[i]["terminal_observation"] = info["final_obs"][i]
+                infos[i]["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
+            return obs, reward.astype(np.float32), dones, infos
+
+        def _per_env(self, info: dict[str, Any], dones: np.ndarray, final: dict[str, Any]) -> list[dict[str, Any]]:
+            cols = {k: np.where(dones, final[k], info[k]) if final else info[k] for k in ("distance", "reached")}
+            cols["position"] = np.where(dones[:, None], final["position"], info["position"]) if final else info["position"]
+            return [
+                {
+                    "position": cols["position"][i].copy(),
+                    "distance": float(cols["distance"][i]),
+                    "reached": bool(cols["reached"][i]),
+                    "is_success": bool(cols["reached"][i]),
+                }
+                for i in range(self.num_envs)
+            ]
+
+        def close(self) -> None:
+            self.venv.close()
+
+        def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
+            return [getattr(self.venv, attr_name)] * len(self._get_indices(indices))
+
+        def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
+            setattr(self.venv, attr_name, value)
+
+        def env_method(self, method_name: str, *method_args: Any, indices: Any = None, **method_kwargs: Any) -> list:
+            result = getattr(self.venv, method_name)(*method_args, **method_kwargs)
+            return [result] * len(self._get_indices(indices))
+
+        def env_is_wrapped(self, wrapper_class: type, indices: Any = None) -> list[bool]:
+            return [False] * len(self._get_indices(indices))
+
+    return PointMassSB3VecEnv
+
+
+def make_sb3_vec_env(num_envs: int, seed: int | None = None, **env_kwargs: Any) -> Any:
+    """An SB3 ``VecEnv`` of ``num_envs`` batched copies (imports stable-baselines3 here).
+
+    :param num_envs: number of copies.
+    :param seed: if given, copy ``i`` is seeded with ``seed + i`` at the first ``reset()``.
+    :param env_kwargs: passed to :class:`PointMassVecEnv` (``quadrant``, ``start``,
+        ``terminate_outside``, ``max_steps``).
+    :return: the SB3 ``VecEnv``.
+    """
+    venv = _sb3_adapter_class()(PointMassVecEnv(num_envs, **env_kwargs))
+    if seed is not None:
+        venv.seed(seed)
+    return venv
