@@ -1,0 +1,288 @@
+"""TorchRL adapter: a policy module that writes reliability keys, a loss that trains the estimators, a switch.
+
+Reliability is **higher = more trustworthy**, in ``[0, 1]``; RND uncertainty is **higher =
+less known**. :class:`ReliabilityModule` runs any TorchRL policy (``QValueActor``,
+``TensorDictModule``, ``TensorDictSequential``) and writes ``"reliability"`` plus one
+``"reliability_<tap>"`` (and ``"rnd_<tap>"``) key per tap into the TensorDict, so it sits
+inside a ``Collector`` and its keys land in the replay buffer. :class:`ReliabilityLoss`
+trains the estimators from replay samples (never the policy). :class:`ReliabilitySwitchModule`
+acts, per state, with the most reliable of several policies.
+
+Typical use::
+
+    actor = QValueActor(MLP(out_features=n, num_cells=[64]), in_keys=["observation"], spec=env.action_spec)
+    scored = ReliabilityModule(actor, make_monitor(actor, sampler))
+    policy = TensorDictSequential(scored, EGreedyModule(env.action_spec))
+    collector = Collector(env, policy, frames_per_batch=..., total_frames=...)
+    rel_loss = ReliabilityLoss(scored.monitor)
+    for data in collector:
+        buffer.extend(data)                  # data["reliability"] is there
+        rel_loss.update(buffer.sample())     # one estimator step
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import torch
+from torch import nn
+
+try:
+    from tensordict import TensorDict, TensorDictBase
+    from tensordict.nn import TensorDictModuleBase
+    from torchrl.objectives import LossModule
+except ImportError as exc:  # pragma: no cover - exercised only without TorchRL
+    raise ImportError(
+        "reliability_wrapper.integrations.torchrl needs torchrl and tensordict: pip install 'reliability-wrapper[torchrl]'"
+    ) from exc
+
+from ..monitor import BOTH, ReliabilityMonitor
+from ..samplers import Sampler
+from ..switch import Criterion, by_reliability, choose
+from ..taps import TapSpec, as_spec, input_of
+
+__all__ = ["ReliabilityLoss", "ReliabilityModule", "ReliabilitySwitchModule", "discover_taps", "make_monitor"]
+
+NestedKey = str | tuple[str, ...]
+
+
+def discover_taps(
+    policy: nn.Module, features: nn.Module | TapSpec | None = None, input: nn.Module | TapSpec | None = None  # noqa: A002
+) -> dict[str, TapSpec]:
+    """Default taps of an MLP policy: ``"input"`` = input of its first ``Linear``, ``"features"`` = input of its last.
+
+    :param policy: the TorchRL policy (for a ``QValueActor`` the Q-network inside it).
+    :param features: override of the feature tap (a module means its output).
+    :param input: override of the input tap (a module means its output), e.g. for a conv net.
+    :return: ``{"input": TapSpec, "features": TapSpec}``.
+    :raises ValueError: if the policy has no ``Linear`` layer and an override is missing.
+    """
+    linears = [m for m in policy.modules() if isinstance(m, nn.Linear)]
+    if not linears and (input is None or features is None):
+        raise ValueError(f"{type(policy).__name__} has no nn.Linear; pass input=<module> and features=<module>")
+    return {
+        "input": as_spec(input) if input is not None else input_of(linears[0]),
+        "features": as_spec(features) if features is not None else input_of(linears[-1]),
+    }
+
+
+def make_monitor(
+    policy: TensorDictModuleBase,
+    sampler: Sampler | Callable[[int, torch.Generator], torch.Tensor],
+    *,
+    taps: Mapping[str, nn.Module | TapSpec] | None = None,
+    observation_key: NestedKey = "observation",
+    **monitor_kwargs: Any,
+) -> ReliabilityMonitor:
+    """A monitor whose forward runs a TorchRL policy on an observation tensor.
+
+    The monitor's ``output`` is the policy's output TensorDict.
+
+    :param policy: the TorchRL policy module.
+    :param sampler: irrelevant-state sampler ``(n, generator) -> observations``.
+    :param taps: replaces :func:`discover_taps`.
+    :param observation_key: where the policy reads the observation.
+    :param monitor_kwargs: more keyword arguments of :class:`ReliabilityMonitor` (``rnd``, ``seed``, ...).
+    :return: the monitor (hooks attached to ``policy``).
+    """
+
+    def forward(obs: torch.Tensor) -> TensorDictBase:
+        return policy(TensorDict({observation_key: obs}, batch_size=obs.shape[:1], device=obs.device))
+
+    taps = taps if taps is not None else discover_taps(policy)
+    return ReliabilityMonitor(policy, sampler, taps, forward=forward, **monitor_kwargs)
+
+
+def _scores_to(td: TensorDictBase, scores: Any, key: NestedKey, tap: str, rnd: bool) -> None:
+    shape = td.batch_size
+    for name, value in scores.reliability.items():
+        td.set(f"reliability_{name}", value.reshape(shape))
+    if rnd:
+        for name, value in scores.uncertainty.items():
+            td.set(f"rnd_{name}", value.reshape(shape))
+    td.set(key, scores.reliability[tap].reshape(shape))
+
+
+class ReliabilityModule(TensorDictModuleBase):
+    """Run a TorchRL policy and write its reliability into the TensorDict (one policy pass).
+
+    Writes ``out_key`` (default ``"reliability"``: the ``"both"`` score, or the only tap's),
+    ``"reliability_<tap>"`` per tap (and ``"both"``) and, with RND, ``"rnd_<tap>"``, each of the
+    TensorDict's batch shape. The policy's own outputs are unchanged.
+
+    :param policy: a ``TensorDictModuleBase`` (``QValueActor``, ``TensorDictSequential``, ...).
+    :param monitor: a monitor on ``policy`` (see :func:`make_monitor`).
+    :param out_key: the key of the main reliability score.
+    :param tap: which tap's score goes to ``out_key``; default ``"both"`` when there are several.
+    :param rnd: also write the RND uncertainties.
+    """
+
+    def __init__(
+        self,
+        policy: TensorDictModuleBase,
+        monitor: ReliabilityMonitor,
+        *,
+        out_key: NestedKey = "reliability",
+        tap: str | None = None,
+        rnd: bool = True,
+    ) -> None:
+        super().__init__()
+        if not TensorDictModuleBase.is_tdmodule_compatible(policy):
+            raise TypeError(f"policy must be a TensorDict module with in_keys/out_keys, got {type(policy).__name__}")
+        if monitor.policy is not policy:
+            raise ValueError("monitor.policy is not this policy; build it with make_monitor(policy, sampler)")
+        names = list(monitor.feature_sizes) + ([BOTH] if len(monitor.feature_sizes) > 1 else [])
+        self.tap = tap if tap is not None else names[-1]
+        if self.tap not in names:
+            raise ValueError(f"tap must be one of {names}, got {self.tap!r}")
+        self.policy = policy
+        object.__setattr__(self, "monitor", monitor)  # kept beside, not inside: save it with save_checkpoint
+        self.out_key = out_key
+        self.rnd = rnd and bool(len(monitor.rnd))
+        self.in_keys = list(policy.in_keys)
+        extra = [f"reliability_{n}" for n in names] + ([f"rnd_{n}" for n in names] if self.rnd else [])
+        self.out_keys = list(policy.out_keys) + [out_key] + extra
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Run the policy under the monitor's capture and write the scores.
+
+        :param tensordict: input with the policy's ``in_keys``; any batch shape (also none).
+        :return: the same TensorDict with the policy's outputs and the reliability keys.
+        """
+        shape = tensordict.batch_size
+        flat = tensordict.reshape(-1)
+        with self.monitor.capture() as feats:
+            flat = self.policy(flat)
+        scores = self.monitor.score_features(feats)
+        _scores_to(flat, scores, self.out_key, self.tap, self.rnd)
+        tensordict.update(flat.reshape(shape) if len(shape) != 1 else flat)
+        return tensordict
+
+
+class ReliabilityLoss(LossModule):
+    """Train a monitor's estimators (reliability and RND) from replay samples; the policy is untouched.
+
+    ``forward`` returns differentiable ``loss_reliability_<tap>`` and ``loss_rnd_<tap>`` that
+    depend on the estimators' parameters only (the policy's features are computed without
+    grad); :meth:`update` takes one step with each estimator's own optimiser, the same step
+    as :meth:`ReliabilityMonitor.update`. Irrelevant states come from the monitor's sampler
+    and generator.
+
+    :param monitor: the monitor to train (registered as a submodule: ``parameters()`` are the estimators').
+    :param observation_key: where replay samples hold the trained observation.
+    """
+
+    def __init__(self, monitor: ReliabilityMonitor, observation_key: NestedKey = "observation") -> None:
+        super().__init__()
+        self.monitor = monitor
+        self.observation_key = observation_key
+        self.in_keys = [observation_key]
+        taps = list(monitor.feature_sizes)
+        self.out_keys = [f"loss_reliability_{n}" for n in taps] + [f"loss_rnd_{n}" for n in monitor.rnd]
+
+    def _observations(self, tensordict: TensorDictBase) -> torch.Tensor:
+        obs = tensordict.get(self.observation_key, None)
+        if obs is None:
+            keys = list(tensordict.keys(True))
+            raise KeyError(f"no {self.observation_key!r} in the sample (keys: {keys}); pass observation_key=")
+        return obs.reshape(-1, *obs.shape[tensordict.batch_dims:])
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Loss terms of one replay batch; also ``reliability_trained_<tap>`` (mean, detached).
+
+        :param tensordict: a replay sample with ``observation_key``.
+        :return: a TensorDict of scalars.
+        """
+        monitor = self.monitor
+        obs = self._observations(tensordict)
+        irrelevant = monitor.sampler(obs.shape[0], monitor.generator).to(device=obs.device, dtype=obs.dtype)
+        feats = monitor.features(torch.cat([obs, irrelevant]))
+        n, out = obs.shape[0], {}
+        for name, est in monitor.reliability.items():
+            terms = est.loss(feats[name][:n], feats[name][n:])
+            out[f"loss_reliability_{name}"] = terms["loss"]
+            out[f"reliability_trained_{name}"] = -terms["improve"].detach()
+        for name, est in monitor.rnd.items():
+            out[f"loss_rnd_{name}"] = est.loss(feats[name][:n])["loss"]
+        return TensorDict(out, batch_size=[])
+
+    def update(self, tensordict: TensorDictBase) -> dict[str, float]:
+        """One optimiser step of every estimator on a replay sample.
+
+        :return: the loss terms (and trained-state reliabilities) as floats.
+        """
+        losses = self(tensordict)
+        ests = [*self.monitor.reliability.values(), *self.monitor.rnd.values()]
+        for est in ests:
+            est.optimizer.zero_grad(set_to_none=True)
+        sum(losses[k] for k in self.out_keys).backward()
+        for est in ests:
+            est.optimizer.step()
+            est.updates_ += 1
+        return {k: float(v.detach()) for k, v in losses.items()}
+
+
+class ReliabilitySwitchModule(TensorDictModuleBase):
+    """Per state, act with the most reliable of N scored policies (the paper's switching, Sec. 6).
+
+    Each policy runs on its own copy of the input; the chosen policy's ``action_key`` (and
+    any other of its ``copy_keys``) is written, with ``"policy_index"`` ``(batch,)`` and
+    ``"switch_values"`` ``(batch, N)``. Ties go to the policy listed first; NaN ranks lowest.
+
+    :param policies: :class:`ReliabilityModule` s, one per policy.
+    :param criterion: ranks policies from their ``MonitorOutput`` s; default :func:`by_reliability`
+        at each module's ``tap``.
+    :param action_key: the key of the action each policy writes.
+    :param copy_keys: more keys to take from the chosen policy (e.g. ``"action_value"``).
+    """
+
+    def __init__(
+        self,
+        policies: Sequence[ReliabilityModule],
+        criterion: Criterion | None = None,
+        *,
+        action_key: NestedKey = "action",
+        copy_keys: Sequence[NestedKey] = (),
+    ) -> None:
+        super().__init__()
+        policies = list(policies)
+        if not policies or not all(isinstance(p, ReliabilityModule) for p in policies):
+            raise TypeError("policies must be a non-empty list of ReliabilityModule")
+        taps = {p.tap for p in policies}
+        if criterion is None and len(taps) != 1:
+            raise ValueError(f"policies score different taps {sorted(taps)}; pass criterion=by_reliability(<tap>)")
+        self.policies = nn.ModuleList(policies)
+        self.criterion = criterion if criterion is not None else by_reliability(taps.pop())
+        self.action_key = action_key
+        self.copy_keys = [action_key, *copy_keys, policies[0].out_key]
+        self.in_keys = sorted({k for p in policies for k in p.in_keys}, key=str)
+        self.out_keys = [*self.copy_keys, "policy_index", "switch_values"]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Score with every policy and write the chosen policy's action.
+
+        :param tensordict: input with every policy's ``in_keys``.
+        :return: the same TensorDict with the chosen outputs.
+        """
+        shape = tensordict.batch_size
+        flat = tensordict.reshape(-1)
+        runs, outputs = [], []
+        for module in self.policies:
+            td = flat.select(*module.in_keys).clone(False)
+            with module.monitor.capture() as feats:
+                td = module.policy(td)
+            scores = module.monitor.score_features(feats)
+            _scores_to(td, scores, module.out_key, module.tap, False)
+            runs.append(td)
+            outputs.append(scores)
+        values = self.criterion(outputs)
+        index = choose(values)
+        rows = torch.arange(flat.shape[0], device=index.device)
+        for key in self.copy_keys:
+            stacked = torch.stack([td.get(key) for td in runs])  # (N, batch, ...)
+            flat.set(key, stacked[index, rows])
+        flat.set("policy_index", index)
+        flat.set("switch_values", values.to(torch.float32))
+        tensordict.update(flat.reshape(shape) if len(shape) != 1 else flat)
+        return tensordict
