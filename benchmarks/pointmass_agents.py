@@ -200,6 +200,7 @@ def train_torchrl(cfg: AgentConfig, seed: int, quadrant: int | None, samplers: d
     target = SoftUpdate(loss, tau=cfg.tau)
     rel_losses = [ReliabilityLoss(m) for m in monitors.values()]
     bar = _bar(steps, f"DQN seed {seed} " + (f"quadrant {quadrant}" if quadrant else "full ring"))
+    rows = torch.Generator().manual_seed(seed)
     t0, n_frames, grads, est_updates = time.perf_counter(), 0, 0, 0
     for i, data in enumerate(collector):
         buffer.extend(data.reshape(-1))
@@ -216,8 +217,8 @@ def train_torchrl(cfg: AgentConfig, seed: int, quadrant: int | None, samplers: d
         target.step()
         grads += 1
         if i % cfg.estimator_every == 0:
-            for rl in rel_losses:
-                rl.update(buffer.sample())
+            for rl in rel_losses:  # own generator: ReplayBuffer.sample() would use the DQN's stream
+                rl.update(buffer[torch.randint(len(buffer), (cfg.estimator_batch,), generator=rows)])
             est_updates += 1
     bar.close()
     collector.shutdown()

@@ -151,6 +151,12 @@ class SeedResult:
     timings: dict[str, float] = field(default_factory=dict)
 
 
+def _progress(items, desc: str):
+    from tqdm.auto import tqdm
+
+    return tqdm(items, desc=desc, leave=False, disable=None)
+
+
 def _phase(res: SeedResult, seed: int, name: str, t0: float) -> None:
     res.timings[name] = time.perf_counter() - t0
     print(f"[seed {seed}] {name}: {res.timings[name]:.1f} s", flush=True)
@@ -198,7 +204,7 @@ def run_seed(cfg: Config, seed: int, out: Path) -> SeedResult:
     quads = [train(cfg, seed, q, {cfg.samplers[0]: make_sampler(cfg.samplers[0])}) for q in (1, 2, 3, 4)]
     _phase(res, seed, "train quadrant models", t0)
     t0 = time.perf_counter()
-    for q, agent in zip((1, 2, 3, 4), quads):
+    for q, agent in _progress(list(zip((1, 2, 3, 4), quads)), f"seed {seed}: evaluate quadrant models"):
         mon = agent.monitors[cfg.samplers[0]]
         gq = rollout(scored_policy(mon), grid)
         rq = rollout(scored_policy(mon), ring, record_trajectories=False)
@@ -210,7 +216,7 @@ def run_seed(cfg: Config, seed: int, out: Path) -> SeedResult:
 
     t0 = time.perf_counter()
     monitors = [a.monitors[cfg.samplers[0]] for a in quads]
-    for rule in RULES:
+    for rule in _progress(RULES, f"seed {seed}: switching rules"):
         gs = rollout(switch_policy(monitors, rule, seed), grid)
         rs = rollout(switch_policy(monitors, rule, seed), ring, record_trajectories=False)
         idx = gs.scores["switch/index"][gs.step_mask]

@@ -14,8 +14,8 @@ from typing import Any
 import torch
 from torch import nn
 
-from ._validation import as_batch
-from .networks import first_parameter, mlp, resolve_seed, seeded
+from ._pair import PairEstimator, check_common
+from .networks import DEFAULT_HIDDEN, DEFAULT_OUT, mlp, resolve_seed, seeded
 
 
 class _AbsOneSidedGrad(torch.autograd.Function):
@@ -67,7 +67,7 @@ def softsign_distance(reference_out: torch.Tensor, evaluator_out: torch.Tensor, 
     return torch.where(ok, rel, torch.zeros_like(rel))
 
 
-class ReliabilityEstimator(nn.Module):
+class ReliabilityEstimator(PairEstimator):
     """Reliability of a policy per state, from a frozen reference and a trained evaluator.
 
     Reliability (Eq. 14): ``softsign(|Ref(s) - Evalu(s)|)``, **higher = more
@@ -78,8 +78,9 @@ class ReliabilityEstimator(nn.Module):
     reference with ``lam / p * sum |theta_e - theta_r|^p``.
 
     :param in_features: width of the states (or features) to score.
-    :param hidden: hidden widths of the default MLP (softsign hidden layers, linear output).
-    :param out_features: output width of the default MLP.
+    :param hidden: hidden widths of the default MLP (softsign hidden layers, linear output);
+        default :data:`~reliability_wrapper.networks.DEFAULT_HIDDEN`, ``(12, 12)``.
+    :param out_features: output width of the default MLP; default ``DEFAULT_OUT``, 4.
     :param network: any ``nn.Module`` mapping ``(batch, in_features)`` to ``(batch, k)``;
         replaces the default MLP. It is deep-copied into the reference and the evaluator.
     :param lam: regularisation weight lambda of Eq. 18 (paper: L1 with 1e-4).
@@ -91,11 +92,13 @@ class ReliabilityEstimator(nn.Module):
         global generator. Construction never changes torch's global random stream otherwise.
     """
 
+    trained_name = "evaluator"
+
     def __init__(
         self,
         in_features: int,
-        hidden: Sequence[int] = (64, 64),
-        out_features: int = 8,
+        hidden: Sequence[int] = DEFAULT_HIDDEN,
+        out_features: int = DEFAULT_OUT,
         *,
         network: nn.Module | None = None,
         lam: float = 1e-4,
@@ -106,14 +109,11 @@ class ReliabilityEstimator(nn.Module):
         seed: int | None = None,
     ) -> None:
         super().__init__()
-        if not (isinstance(in_features, int) and in_features > 0):
-            raise ValueError(f"in_features must be a positive int, got {in_features!r}")
+        check_common(in_features, lr)
         if lam < 0:
             raise ValueError(f"lam must be >= 0, got {lam}")
         if p <= 0:
             raise ValueError(f"p must be > 0, got {p}")
-        if lr <= 0:
-            raise ValueError(f"lr must be > 0, got {lr}")
         if forget_weight < 0:
             raise ValueError(f"forget_weight must be >= 0, got {forget_weight}")
         self.seed = resolve_seed(seed)
@@ -124,9 +124,8 @@ class ReliabilityEstimator(nn.Module):
             raise TypeError(f"network must be an nn.Module, got {type(network).__name__}")
         self.reference = copy.deepcopy(network)
         self.evaluator = copy.deepcopy(network)
-        first_parameter(self.evaluator, "network")
         self.reference.requires_grad_(False)
-        self.in_features = in_features
+        self._finish(in_features, lr)
         self.config: dict[str, Any] = {
             "in_features": in_features,
             "hidden": [int(h) for h in hidden],
@@ -139,18 +138,8 @@ class ReliabilityEstimator(nn.Module):
             "seed": self.seed,
             "custom_network": type(network).__name__ if custom else None,
         }
-        self.register_buffer("updates_", torch.zeros((), dtype=torch.int64))
-        self.optimizer = torch.optim.Adam(self.evaluator.parameters(), lr=lr)
 
     # -- scoring ---------------------------------------------------------------
-    @property
-    def device(self) -> torch.device:
-        return first_parameter(self.reference, "reference").device
-
-    @property
-    def dtype(self) -> torch.dtype:
-        return first_parameter(self.reference, "reference").dtype
-
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Reliability of a validated ``(batch, in_features)`` tensor, differentiable."""
         return softsign_distance(self.reference(x), self.evaluator(x))
@@ -164,9 +153,6 @@ class ReliabilityEstimator(nn.Module):
         :return: ``(batch,)`` tensor.
         """
         return self(self._check(x))
-
-    def _check(self, x: Any, name: str = "input") -> torch.Tensor:
-        return as_batch(x, features=self.in_features, dtype=self.dtype, device=self.device, name=name)
 
     # -- training --------------------------------------------------------------
     def regularizer(self) -> torch.Tensor:
@@ -205,12 +191,7 @@ class ReliabilityEstimator(nn.Module):
 
         :return: the loss terms as floats.
         """
-        terms = self.loss(trained, irrelevant)
-        self.optimizer.zero_grad(set_to_none=True)
-        terms["loss"].backward()
-        self.optimizer.step()
-        self.updates_ += 1
-        return {k: float(v.detach()) for k, v in terms.items()}
+        return self._step(self.loss(trained, irrelevant))
 
     def extra_repr(self) -> str:
         c = self.config

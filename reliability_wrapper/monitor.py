@@ -16,7 +16,7 @@ from torch import nn
 
 from ._validation import ReliabilityInputError
 from .estimator import ReliabilityEstimator
-from .fused import FusedScorer, fused_update
+from .fused import FusedScorer, all_finite, fused_update
 from .rnd import RNDEstimator
 from .samplers import Sampler, as_sampler, draw
 from .taps import TapSet, TapSpec, input_of
@@ -138,7 +138,7 @@ class ReliabilityMonitor(nn.Module):
         return obs.to(p.device) if p is not None and isinstance(obs, torch.Tensor) else obs
 
     def _run(self, obs: Any) -> tuple[Any, dict[str, torch.Tensor]]:
-        if isinstance(obs, torch.Tensor) and obs.is_floating_point() and not bool(torch.isfinite(obs).all()):
+        if isinstance(obs, torch.Tensor) and obs.is_floating_point() and not all_finite(obs):
             raise ReliabilityInputError("observations contain NaN or inf; scores are undefined there")
         with self.taps.capture() as feats:
             out = self._forward(obs)

@@ -10,6 +10,13 @@ from torch import nn
 
 T = TypeVar("T")
 
+#: Default estimator sizes (ReliabilityEstimator and RNDEstimator): two hidden layers of 12, output 4.
+#: Chosen with ``benchmarks/overhead.py``: reliability on the input and the 64-d features of a
+#: [64, 64] point-mass Q-network then costs 1.47x the policy's multiply-adds (the issue asks
+#: <= 1.5x; the earlier (64, 64) / 8 cost 5.9x). Its AUROC cost there is in the README.
+DEFAULT_HIDDEN: tuple[int, ...] = (12, 12)
+DEFAULT_OUT: int = 4
+
 #: Activations a default MLP may use, by name (names travel in checkpoint manifests).
 ACTIVATIONS: dict[str, type[nn.Module]] = {
     "softsign": nn.Softsign,

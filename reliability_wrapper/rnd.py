@@ -12,8 +12,8 @@ from typing import Any
 import torch
 from torch import nn
 
-from ._validation import as_batch
-from .networks import first_parameter, mlp, resolve_seed, seeded
+from ._pair import PairEstimator, check_common
+from .networks import DEFAULT_HIDDEN, DEFAULT_OUT, mlp, resolve_seed, seeded
 
 
 def rnd_error(target_out: torch.Tensor, predictor_out: torch.Tensor) -> torch.Tensor:
@@ -21,7 +21,7 @@ def rnd_error(target_out: torch.Tensor, predictor_out: torch.Tensor) -> torch.Te
     return (predictor_out - target_out).pow(2).flatten(1).mean(dim=1)
 
 
-class RNDEstimator(nn.Module):
+class RNDEstimator(PairEstimator):
     """RND uncertainty: a frozen random target and a predictor trained to match it.
 
     ``uncertainty(x)`` is the mean squared error between predictor and target,
@@ -30,8 +30,9 @@ class RNDEstimator(nn.Module):
     uncertainty is neither zero nor the same from seed to seed.
 
     :param in_features: width of the states (or features) to score.
-    :param hidden: hidden widths of the default MLPs (softsign hidden layers, linear output).
-    :param out_features: embedding width.
+    :param hidden: hidden widths of the default MLPs (softsign hidden layers, linear output);
+        default :data:`~reliability_wrapper.networks.DEFAULT_HIDDEN`, ``(12, 12)``.
+    :param out_features: embedding width; default ``DEFAULT_OUT``, 4.
     :param target: optional user network for the target (used as given, frozen).
     :param predictor: optional user network for the predictor (used as given).
     :param lr: Adam learning rate of the predictor.
@@ -39,11 +40,13 @@ class RNDEstimator(nn.Module):
     :param seed: seed of the default networks' initialisation; ``None`` draws one.
     """
 
+    trained_name = "predictor"
+
     def __init__(
         self,
         in_features: int,
-        hidden: Sequence[int] = (64, 64),
-        out_features: int = 8,
+        hidden: Sequence[int] = DEFAULT_HIDDEN,
+        out_features: int = DEFAULT_OUT,
         *,
         target: nn.Module | None = None,
         predictor: nn.Module | None = None,
@@ -52,10 +55,7 @@ class RNDEstimator(nn.Module):
         seed: int | None = None,
     ) -> None:
         super().__init__()
-        if not (isinstance(in_features, int) and in_features > 0):
-            raise ValueError(f"in_features must be a positive int, got {in_features!r}")
-        if lr <= 0:
-            raise ValueError(f"lr must be > 0, got {lr}")
+        check_common(in_features, lr)
         self.seed = resolve_seed(seed)
         custom = target is not None or predictor is not None
         if (target is None) != (predictor is None):
@@ -67,9 +67,8 @@ class RNDEstimator(nn.Module):
             )
         self.target = target
         self.predictor = predictor
-        first_parameter(self.predictor, "predictor")
         self.target.requires_grad_(False)
-        self.in_features = in_features
+        self._finish(in_features, lr)
         self.config: dict[str, Any] = {
             "in_features": in_features,
             "hidden": [int(h) for h in hidden],
@@ -79,16 +78,6 @@ class RNDEstimator(nn.Module):
             "seed": self.seed,
             "custom_network": type(target).__name__ if custom else None,
         }
-        self.register_buffer("updates_", torch.zeros((), dtype=torch.int64))
-        self.optimizer = torch.optim.Adam(self.predictor.parameters(), lr=lr)
-
-    @property
-    def device(self) -> torch.device:
-        return first_parameter(self.predictor, "predictor").device
-
-    @property
-    def dtype(self) -> torch.dtype:
-        return first_parameter(self.predictor, "predictor").dtype
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Uncertainty of a validated ``(batch, in_features)`` tensor, differentiable."""
@@ -101,24 +90,17 @@ class RNDEstimator(nn.Module):
         :param x: ``(batch, in_features)`` floating tensor on this estimator's device.
         :return: ``(batch,)`` tensor.
         """
-        x = as_batch(x, features=self.in_features, dtype=self.dtype, device=self.device)
-        err = self(x)
+        err = self(self._check(x))
         big = torch.finfo(err.dtype).max
         return torch.nan_to_num(err, nan=big, posinf=big)
 
     def loss(self, trained: Any) -> dict[str, torch.Tensor]:
         """The predictor's distillation loss on trained states: ``{"loss"}``."""
-        trained = as_batch(trained, features=self.in_features, dtype=self.dtype, device=self.device, name="trained")
-        return {"loss": self(trained).mean()}
+        return {"loss": self(self._check(trained, "trained")).mean()}
 
     def update(self, trained: Any) -> dict[str, float]:
         """Take one Adam step on the predictor; the target never changes.
 
         :return: the loss as a float.
         """
-        terms = self.loss(trained)
-        self.optimizer.zero_grad(set_to_none=True)
-        terms["loss"].backward()
-        self.optimizer.step()
-        self.updates_ += 1
-        return {k: float(v.detach()) for k, v in terms.items()}
+        return self._step(self.loss(trained))
