@@ -9,6 +9,7 @@ untrained agent for the "before training" maps.
 
 from __future__ import annotations
 
+import copy
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -18,7 +19,7 @@ import numpy as np
 import torch
 
 from reliability_wrapper import ReliabilityMonitor
-from reliability_wrapper.envs import grid_starts
+from reliability_wrapper.envs import grid_starts, ring_starts
 from reliability_wrapper.evaluation import RolloutResult, rollout
 
 SamplerFn = Callable[[int, torch.Generator], torch.Tensor]
@@ -30,10 +31,10 @@ class AgentConfig:
 
     framework: str = "sb3"
     """sb3 (stable-baselines3 DQN) or torchrl (Collector + DQNLoss + replay buffer)"""
-    full_steps: int = 40_000
-    """environment steps of the full-ring model (measured: goal from the whole ring after 3e4)"""
-    quadrant_steps: int = 30_000
-    """environment steps of each quadrant model (Eq. 19)"""
+    full_steps: int = 60_000
+    """most environment steps of the full-ring model (it stops once its training starts are solved)"""
+    quadrant_steps: int = 60_000
+    """most environment steps of each quadrant model (Eq. 19), with the same early stop"""
     n_envs: int = 8
     """batched env copies; one DQN gradient step per batched step"""
     learning_starts: int = 2_000
@@ -60,6 +61,13 @@ class AgentConfig:
     """batched env steps between two estimator updates (about 600 updates for the full model)"""
     estimator_batch: int = 1024
     """observations per estimator update (Table 1's batch)"""
+    check_every: int = 2_500
+    """environment steps between two checks of the goal ratio from 64 training starts"""
+    stop_goal_ratio: float = 0.98
+    """stop the DQN at the first check where this fraction reaches the goal (0: never stop early);
+    otherwise keep the weights of the best check, as SB3's EvalCallback keeps its best model"""
+    final_estimator_updates: int = 300
+    """estimator updates on the final (kept) DQN's features, from its replay buffer"""
 
 
 @dataclass
@@ -114,6 +122,22 @@ def _untrained(monitors: dict[str, ReliabilityMonitor]) -> RolloutResult:
     return rollout(scored_policy(monitors[names[0]], {n: monitors[n] for n in names[1:]}), grid_starts())
 
 
+def training_goal_ratio(q_net: Any, quadrant: int | None, seed: int, n: int = 64) -> float:
+    """Greedy goal ratio from ``n`` starts of the training distribution (episodes end outside the arena).
+
+    DQN's greedy policy swings between checkpoints on this task (measured: a quadrant model at
+    0.00, 1.00, then 0.37 of the ring after 15k, 30k, 45k steps), so training stops at the first
+    check that solves the training task instead of at a fixed step count.
+    """
+
+    def greedy(obs: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return q_values(q_net(torch.as_tensor(obs))).argmax(-1).numpy()
+
+    starts = ring_starts(n, np.random.default_rng(7_000 + seed), quadrant)
+    return rollout(greedy, starts, terminate_outside=True, record_trajectories=False).goal_ratio
+
+
 def _bar(total: int, desc: str):
     from tqdm.auto import tqdm
 
@@ -145,24 +169,45 @@ def train_sb3(cfg: AgentConfig, seed: int, quadrant: int | None, samplers: dict[
         for m in monitors.values()
     ]
 
-    class Progress(BaseCallback):
+    class ProgressAndStop(BaseCallback):
+        """A progress bar; checks of the training task that keep the best weights and stop once solved."""
+
+        ratio, best = float("nan"), -1.0
+        best_state: dict[str, torch.Tensor] | None = None
+
         def _on_training_start(self) -> None:
             self.bar = _bar(steps, f"DQN seed {seed} " + (f"quadrant {quadrant}" if quadrant else "full ring"))
 
         def _on_step(self) -> bool:
             self.bar.update(self.training_env.num_envs)
+            if cfg.stop_goal_ratio > 0 and self.n_calls % max(cfg.check_every // cfg.n_envs, 1) == 0:
+                self.ratio = training_goal_ratio(model.q_net, quadrant, seed)
+                if self.ratio > self.best:
+                    self.best, self.best_state = self.ratio, copy.deepcopy(model.q_net.state_dict())
+                return self.ratio < cfg.stop_goal_ratio
             return True
 
         def _on_training_end(self) -> None:
             self.bar.close()
 
     t0 = time.perf_counter()
-    model.learn(steps, callback=CallbackList([*callbacks, Progress()]))
+    stop = ProgressAndStop()
+    model.learn(steps, callback=CallbackList([*callbacks, stop]))
+    t_dqn = time.perf_counter() - t0
+    if stop.best_state is not None and stop.ratio < stop.best:
+        model.q_net.load_state_dict(stop.best_state)
+    for cb in callbacks:  # align the estimators with the kept features: the DQN no longer moves
+        for _ in range(cfg.final_estimator_updates):
+            cb.monitor.update(cb.sample())
+            cb.updates += 1
     stats = {
         "train/seconds": time.perf_counter() - t0,
+        "train/dqn_seconds": t_dqn,
         "train/env_steps": float(model.num_timesteps),
         "train/dqn_gradient_steps": float(model._n_updates),
         "train/estimator_updates": float(callbacks[0].updates),
+        "train/last_check_goal_ratio": stop.ratio,
+        "train/kept_check_goal_ratio": max(stop.best, stop.ratio),
     }
     return TrainedAgent(monitors, untrained, stats, model)
 
@@ -201,7 +246,14 @@ def train_torchrl(cfg: AgentConfig, seed: int, quadrant: int | None, samplers: d
     rel_losses = [ReliabilityLoss(m) for m in monitors.values()]
     bar = _bar(steps, f"DQN seed {seed} " + (f"quadrant {quadrant}" if quadrant else "full ring"))
     rows = torch.Generator().manual_seed(seed)
-    t0, n_frames, grads, est_updates = time.perf_counter(), 0, 0, 0
+
+    def update_estimators() -> int:
+        for rl in rel_losses:  # own generator: ReplayBuffer.sample() would use the DQN's stream
+            rl.update(buffer[torch.randint(len(buffer), (cfg.estimator_batch,), generator=rows)])
+        return 1
+
+    t0, n_frames, grads, est_updates, ratio = time.perf_counter(), 0, 0, 0, float("nan")
+    best, best_state = -1.0, None
     for i, data in enumerate(collector):
         buffer.extend(data.reshape(-1))
         n_frames += data.numel()
@@ -217,16 +269,28 @@ def train_torchrl(cfg: AgentConfig, seed: int, quadrant: int | None, samplers: d
         target.step()
         grads += 1
         if i % cfg.estimator_every == 0:
-            for rl in rel_losses:  # own generator: ReplayBuffer.sample() would use the DQN's stream
-                rl.update(buffer[torch.randint(len(buffer), (cfg.estimator_batch,), generator=rows)])
-            est_updates += 1
+            est_updates += update_estimators()
+        if cfg.stop_goal_ratio > 0 and i % max(cfg.check_every // frames_per_batch, 1) == 0:
+            ratio = training_goal_ratio(net, quadrant, seed)
+            if ratio > best:
+                best, best_state = ratio, copy.deepcopy(net.state_dict())
+            if ratio >= cfg.stop_goal_ratio:
+                break
     bar.close()
     collector.shutdown()
+    t_dqn = time.perf_counter() - t0
+    if best_state is not None and ratio < best:
+        net.load_state_dict(best_state)
+    for _ in range(cfg.final_estimator_updates):  # align the estimators with the kept features
+        est_updates += update_estimators()
     stats = {
         "train/seconds": time.perf_counter() - t0,
+        "train/dqn_seconds": t_dqn,
         "train/env_steps": float(n_frames),
         "train/dqn_gradient_steps": float(grads),
         "train/estimator_updates": float(est_updates),
+        "train/last_check_goal_ratio": ratio,
+        "train/kept_check_goal_ratio": max(best, ratio),
     }
     return TrainedAgent(monitors, untrained, stats, actor)
 

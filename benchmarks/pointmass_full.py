@@ -66,7 +66,7 @@ class Config(AgentConfig):
     def quick_budget(self) -> Config:
         return dataclasses.replace(
             self, seeds=1, full_steps=6_000, quadrant_steps=3_000, learning_starts=1_000, ring_starts=32,
-            estimator_every=2, estimator_batch=256,
+            estimator_every=2, estimator_batch=256, check_every=2_000, final_estimator_updates=50,
         )
 
 
