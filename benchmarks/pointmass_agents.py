@@ -9,7 +9,9 @@ untrained agent for the "before training" maps.
 
 from __future__ import annotations
 
+import argparse
 import copy
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -296,3 +298,30 @@ def train_torchrl(cfg: AgentConfig, seed: int, quadrant: int | None, samplers: d
 
 
 TRAINERS: dict[str, Callable[..., TrainedAgent]] = {"sb3": train_sb3, "torchrl": train_torchrl}
+
+
+def add_dataclass_flags(parser: argparse.ArgumentParser, cls: type, docs: dict[str, str] | None = None) -> None:
+    """One ``--flag`` per dataclass field, defaulting to absent (so a caller sees what was given)."""
+    for f in dataclasses.fields(cls):
+        help_text = f"{(docs or {}).get(f.name, '')} (default: {f.default})"
+        flag, kw = "--" + f.name.replace("_", "-"), {"default": argparse.SUPPRESS, "help": help_text}
+        if f.type in ("bool", bool):
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, **kw)
+        elif "tuple" in str(f.type):
+            parser.add_argument(flag, type=lambda s: tuple(x for x in s.split(",") if x), **kw)
+        else:
+            parser.add_argument(flag, type=type(f.default), **kw)
+
+
+def field_docs(*classes: type) -> dict[str, str]:
+    """The docstring under each dataclass field, for ``--help``."""
+    import ast
+    import inspect
+
+    docs: dict[str, str] = {}
+    for cls in classes:
+        body = ast.parse(inspect.getsource(cls)).body[0].body
+        for a, b in zip(body, body[1:]):
+            if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant):
+                docs[a.target.id] = str(b.value.value)
+    return docs

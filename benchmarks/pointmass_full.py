@@ -36,7 +36,7 @@ from reliability_wrapper.integrations.mlflow import DEFAULT_TRACKING_URI, RunLog
 from reliability_wrapper.metrics import auroc, goal_ratio_by_bin, inside_arena, on_ring, outside_arena, spearman
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from pointmass_agents import TRAINERS, AgentConfig, q_values, scored_policy  # noqa: E402
+from pointmass_agents import TRAINERS, AgentConfig, add_dataclass_flags, field_docs, q_values, scored_policy  # noqa: E402
 
 TAPS = ("input", "features", "both")
 RULES = ("reliability", "rnd", "max_q", "random")
@@ -350,15 +350,8 @@ def log_to_mlflow(logger: RunLogger, cfg: Config, seeds: dict[int, SeedResult], 
 
 def parse_args(argv: list[str] | None = None) -> Config:
     """Flags from the dataclass fields; ``--quick`` sets small budgets, explicit flags still win."""
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    for f in dataclasses.fields(Config):
-        flag, kw = "--" + f.name.replace("_", "-"), {"default": argparse.SUPPRESS, "help": f"{_doc(f.name)} (default: {f.default})"}
-        if f.type in ("bool", bool):
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, **kw)
-        elif "tuple" in str(f.type):
-            parser.add_argument(flag, type=lambda s: tuple(x for x in s.split(",") if x), **kw)
-        else:
-            parser.add_argument(flag, type=type(f.default), **kw)
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    add_dataclass_flags(parser, Config, FIELD_DOCS)
     given = vars(parser.parse_args(argv))
     cfg = Config(quick=given.get("quick", False))
     cfg = cfg.quick_budget() if cfg.quick else cfg
@@ -369,10 +362,6 @@ def parse_args(argv: list[str] | None = None) -> Config:
     for name in cfg.samplers:
         make_sampler(name)
     return cfg
-
-
-def _doc(name: str) -> str:
-    return FIELD_DOCS.get(name, "")
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
@@ -417,21 +406,7 @@ def _json_default(o: Any) -> Any:
     raise TypeError(type(o).__name__)
 
 
-def _field_docs() -> dict[str, str]:
-    """The docstring under each dataclass field, for --help."""
-    import ast
-    import inspect
-
-    docs: dict[str, str] = {}
-    for cls in (AgentConfig, Config):
-        body = ast.parse(inspect.getsource(cls)).body[0].body
-        for a, b in zip(body, body[1:]):
-            if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant):
-                docs[a.target.id] = str(b.value.value)
-    return docs
-
-
-FIELD_DOCS = _field_docs()
+FIELD_DOCS = field_docs(AgentConfig, Config)
 
 if __name__ == "__main__":
     main()

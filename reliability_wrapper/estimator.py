@@ -79,7 +79,7 @@ class ReliabilityEstimator(PairEstimator):
 
     :param in_features: width of the states (or features) to score.
     :param hidden: hidden widths of the default MLP (softsign hidden layers, linear output);
-        default :data:`~reliability_wrapper.networks.DEFAULT_HIDDEN`, ``(12, 12)``.
+        default :data:`~reliability_wrapper.networks.DEFAULT_HIDDEN`, ``(8, 8)``.
     :param out_features: output width of the default MLP; default ``DEFAULT_OUT``, 4.
     :param network: any ``nn.Module`` mapping ``(batch, in_features)`` to ``(batch, k)``;
         replaces the default MLP. It is deep-copied into the reference and the evaluator.

@@ -10,11 +10,12 @@ from torch import nn
 
 T = TypeVar("T")
 
-#: Default estimator sizes (ReliabilityEstimator and RNDEstimator): two hidden layers of 12, output 4.
-#: Chosen with ``benchmarks/overhead.py``: reliability on the input and the 64-d features of a
-#: [64, 64] point-mass Q-network then costs 1.47x the policy's multiply-adds (the issue asks
-#: <= 1.5x; the earlier (64, 64) / 8 cost 5.9x). Its AUROC cost there is in the README.
-DEFAULT_HIDDEN: tuple[int, ...] = (12, 12)
+#: Default estimator sizes (ReliabilityEstimator and RNDEstimator): two hidden layers of 8, output 4.
+#: ``benchmarks/reliability_quality.py`` (docs/reliability_quality.md): the only size measured at
+#: which reliability ranks at least as well as an equal-size RND on both the input and the
+#: feature tap of the point-mass DQN; ``benchmarks/overhead.py``: reliability on the input and
+#: the 64-d features of a [64, 64] Q-network costs 1.29x the policy's multiply-adds (<= 1.5x).
+DEFAULT_HIDDEN: tuple[int, ...] = (8, 8)
 DEFAULT_OUT: int = 4
 
 #: Activations a default MLP may use, by name (names travel in checkpoint manifests).

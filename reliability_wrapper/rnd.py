@@ -31,7 +31,7 @@ class RNDEstimator(PairEstimator):
 
     :param in_features: width of the states (or features) to score.
     :param hidden: hidden widths of the default MLPs (softsign hidden layers, linear output);
-        default :data:`~reliability_wrapper.networks.DEFAULT_HIDDEN`, ``(12, 12)``.
+        default :data:`~reliability_wrapper.networks.DEFAULT_HIDDEN`, ``(8, 8)``.
     :param out_features: embedding width; default ``DEFAULT_OUT``, 4.
     :param target: optional user network for the target (used as given, frozen).
     :param predictor: optional user network for the predictor (used as given).

@@ -40,14 +40,14 @@ def test_update_trains_every_estimator_and_raises_reliability_on_trained_states(
     mon = _monitor(policy, seed=1)
     g = torch.Generator().manual_seed(0)
     cluster = 0.2 * torch.randn(1024, 4, generator=g) + 1.0
-    for _ in range(300):
+    for _ in range(600):  # the default (8, 8) estimators want ~600 updates (docs/reliability_quality.md)
         logs = mon.update(cluster[torch.randint(0, 1024, (128,), generator=g)])
     assert {"reliability/input/loss", "reliability/features/forget", "rnd/features/loss"} <= set(logs)
     rel_in = mon.score(cluster[:256]).reliability
     rel_far = mon.score(0.2 * torch.randn(256, 4, generator=g) - 3.0).reliability
     for tap in ("input", "features", "both"):
         assert float(rel_in[tap].mean()) > 0.5 > float(rel_far[tap].mean())
-    assert all(int(e.updates_) == 300 for e in [*mon.reliability.values(), *mon.rnd.values()])
+    assert all(int(e.updates_) == 600 for e in [*mon.reliability.values(), *mon.rnd.values()])
 
 
 def test_update_never_changes_the_policy_its_mode_or_global_rng():

@@ -1,0 +1,476 @@
+"""Reliability vs RND: ranking (AUROC), threshold transfer, and a study of the choices behind them.
+
+    python benchmarks/reliability_quality.py          # 3 seeds, the whole study (about 10 minutes on 2 cores)
+    python benchmarks/reliability_quality.py --quick  # tiny budgets, 2 seeds, 2 settings (under 1 minute)
+
+Harness. Each DQN (per seed: the full ring and one quadrant model, Eq. 19) is trained
+once with ``pointmass_agents.train_sb3`` and cached (``--cache``) with its replay
+observations. Every estimator setting is then trained offline on those stored
+observations through the frozen Q-network (a :class:`ReliabilityMonitor` per setting,
+reliability and RND side by side on the same batches) and scored on start states:
+the 441 grid starts of Eq. 13 (inside vs outside the arena, ring vs outside) and a
+sample of the model's own replay states (its in-distribution states).
+
+Threshold transfer. On model A the threshold accepts ``accept`` (95%) of A's
+in-distribution states (reliability >= t; RND: uncertainty <= t, from A's raw
+uncertainty); applied unchanged to model B (the next seed's full model, and the same
+seed's quadrant model), it gives B's false-reject rate (B's in-distribution states
+rejected) and false-accept rate (B's outside-arena starts accepted).
+
+Sign: reliability higher = more trustworthy, in [0, 1]; RND uncertainty higher = less known.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from reliability_wrapper import BoxSampler, GaussianSampler, MixtureSampler, ReliabilityMonitor
+from reliability_wrapper.envs import OBS_DIM, ConsistentStateSampler, grid_starts, observation_from_state
+from reliability_wrapper.integrations.mlflow import DEFAULT_TRACKING_URI, RunLogger
+from reliability_wrapper.metrics import auroc, inside_arena, on_ring, outside_arena
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from pointmass_agents import AgentConfig, add_dataclass_flags, train_sb3  # noqa: E402
+
+TAPS = ("input", "features", "both")
+KINDS = ("reliability", "rnd")
+PAIRS = ("seed", "quadrant")
+POLICY_MACS = 20 * 64 + 64 * 64 + 64 * 9
+"""multiply-adds of the policy's 20-64-64-9 Q-network per state"""
+
+
+@dataclass(frozen=True)
+class Setting:
+    """One estimator setting of the study (the same sizes and updates for reliability and RND)."""
+
+    sampler: str = "consistent"
+    """irrelevant sampler: consistent, consistent_wide, box, gaussian, mixture"""
+    hidden: tuple[int, ...] = (16,)
+    """hidden widths of both estimators"""
+    out: int = 4
+    """output width of both estimators"""
+    updates: int = 600
+    """estimator updates (batch ``Config.batch`` from the replay observations)"""
+    lam: float = 1e-4
+    """lambda of Eq. 18"""
+    p: float = 1.0
+    """p of Eq. 18"""
+    forget_weight: float = 1.0
+    """weight of the forget loss (Eq. 16)"""
+
+
+BASE = Setting()
+STUDY: dict[str, Setting] = {
+    "base": BASE,
+    "sampler=consistent_wide": dataclasses.replace(BASE, sampler="consistent_wide"),
+    "sampler=box": dataclasses.replace(BASE, sampler="box"),
+    "sampler=gaussian": dataclasses.replace(BASE, sampler="gaussian"),
+    "sampler=mixture": dataclasses.replace(BASE, sampler="mixture"),
+    "size=8-8x4": dataclasses.replace(BASE, hidden=(8, 8), out=4),
+    "size=16x8": dataclasses.replace(BASE, hidden=(16,), out=8),
+    "size=16-16x4": dataclasses.replace(BASE, hidden=(16, 16), out=4),
+    "size=8-8x4+updates=1800": dataclasses.replace(BASE, hidden=(8, 8), out=4, updates=1800),
+    "size=32x8": dataclasses.replace(BASE, hidden=(32,), out=8),
+    "size=32x8+updates=1800": dataclasses.replace(BASE, hidden=(32,), out=8, updates=1800),
+    "size=64-64x8": dataclasses.replace(BASE, hidden=(64, 64), out=8),
+    "updates=200": dataclasses.replace(BASE, updates=200),
+    "updates=1000": dataclasses.replace(BASE, updates=1000),
+    "updates=1800": dataclasses.replace(BASE, updates=1800),
+    "lam=0": dataclasses.replace(BASE, lam=0.0),
+    "lam=1e-3": dataclasses.replace(BASE, lam=1e-3),
+    "p=2+lam=1e-3": dataclasses.replace(BASE, p=2.0, lam=1e-3),
+    "forget=0.5": dataclasses.replace(BASE, forget_weight=0.5),
+    "forget=2": dataclasses.replace(BASE, forget_weight=2.0),
+}
+"""The study: one choice changed from ``base`` at a time (plus a few extras)."""
+EXTRAS = ("sampler=consistent_wide", "size=16-16x4", "size=8-8x4+updates=1800", "size=32x8+updates=1800")
+"""Settings measured once but left out of the default run, to keep it near 10 minutes on 2 busy cores."""
+DEFAULT_SETTINGS = tuple(name for name in STUDY if name not in EXTRAS)
+
+
+@dataclass
+class Config(AgentConfig):
+    """Benchmark settings; the DQN's own come from :class:`AgentConfig` (estimator fields unused)."""
+
+    seeds: int = 3
+    """number of seeds, run as 0 .. seeds-1 (the seed transfer pairs seed s with s+1)"""
+    settings: tuple[str, ...] = DEFAULT_SETTINGS
+    """names of the study settings to run (keys of STUDY, or ``all``); the first is the reference"""
+    updates_scale: float = 1.0
+    """factor on every setting's number of updates (``--quick`` uses a small one)"""
+    batch: int = 1024
+    """trained (and as many irrelevant) observations per estimator update"""
+    accept: float = 0.95
+    """share of model A's in-distribution states its threshold accepts"""
+    id_states: int = 4096
+    """in-distribution states scored per model (a sample of its replay observations)"""
+    cache: str = "/tmp/reliability_quality_agents"
+    """folder for the trained DQNs and their replay observations (reused when the budgets match)"""
+    tracking_uri: str = DEFAULT_TRACKING_URI
+    """MLflow tracking URI"""
+    experiment: str = "reliability_quality"
+    """MLflow experiment name"""
+    out: str = "runs/reliability_quality"
+    """folder for summary.json and tables.md"""
+    quick: bool = False
+    """tiny budgets, 2 seeds, 2 settings (under a minute)"""
+
+    def quick_budget(self) -> Config:
+        """Tiny budgets for ``--quick`` (a smoke run of every phase, numbers meaningless)."""
+        return dataclasses.replace(
+            self, seeds=2, full_steps=2_000, quadrant_steps=1_500, learning_starts=500, batch=128,
+            updates_scale=0.02, id_states=256, settings=("base", "sampler=mixture"),
+        )
+
+
+@dataclass
+class Agent:
+    """A trained DQN and the observations of its replay buffer."""
+
+    model: Any
+    obs: np.ndarray
+    name: str
+
+
+# -- harness: DQNs trained once, cached ---------------------------------------------------
+_ESTIMATOR_FIELDS = {"estimator_every", "estimator_batch", "final_estimator_updates"}
+
+
+def _agent_key(cfg: Config, seed: int, quadrant: int | None) -> str:
+    """Cache name: model, seed and a hash of every DQN field of :class:`AgentConfig` (not the estimators')."""
+    fields = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(AgentConfig) if f.name not in _ESTIMATOR_FIELDS}
+    blob = json.dumps(fields, sort_keys=True, default=list)
+    return f"{'full' if quadrant is None else f'q{quadrant}'}_s{seed}_{hashlib.sha256(blob.encode()).hexdigest()[:10]}"
+
+
+def load_or_train(cfg: Config, seed: int, quadrant: int | None) -> Agent:
+    """The SB3 DQN of ``pointmass_agents.train_sb3`` (estimators off) and its replay observations."""
+    from stable_baselines3 import DQN
+
+    root = Path(cfg.cache)
+    root.mkdir(parents=True, exist_ok=True)
+    key = _agent_key(cfg, seed, quadrant)
+    if not (root / f"{key}.npy").exists():
+        off = {"estimator_every": 10**9, "final_estimator_updates": 0}  # the DQN only; its estimators are not used
+        known = {f.name for f in dataclasses.fields(cfg)}
+        agent = train_sb3(dataclasses.replace(cfg, **{k: v for k, v in off.items() if k in known}), seed, quadrant,
+                          {"consistent": ConsistentStateSampler()})
+        for mon in agent.monitors.values():
+            mon.detach()
+        buf = agent.model.replay_buffer
+        obs = buf.observations[: buf.buffer_size if buf.full else buf.pos].reshape(-1, OBS_DIM).astype(np.float32)
+        agent.model.save(root / f"{key}.zip")
+        np.save(root / f"{key}.tmp.npy", obs)
+        (root / f"{key}.tmp.npy").rename(root / f"{key}.npy")  # the .npy marks a complete entry
+    model = DQN.load(root / f"{key}.zip", device="cpu")
+    return Agent(model, np.load(root / f"{key}.npy"), key)
+
+
+def ring_success(agent: Agent, quadrant: int | None, n: int = 64) -> float:
+    """Greedy goal ratio from ``n`` ring starts (of the model's own quadrant), to show the DQN learned."""
+    from reliability_wrapper.envs import ring_starts
+    from reliability_wrapper.evaluation import rollout
+
+    q_net = agent.model.policy.q_net
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return q_net(torch.as_tensor(obs)).argmax(-1).numpy()
+
+    return rollout(act, ring_starts(n, np.random.default_rng(12345), quadrant), record_trajectories=False).goal_ratio
+
+
+def quadrant_of(seed: int) -> int:
+    """The quadrant model paired with ``seed`` (1..4, a different one per seed)."""
+    return seed % 4 + 1
+
+
+# -- estimators on one agent ------------------------------------------------------------
+class PerturbedSampler:
+    """Stored trained observations plus Gaussian noise: ``data[i] + scale * std * N(0, 1)``.
+
+    Negatives just off the trained states (the "perturbed trained states" of the study);
+    ``std`` is the per-feature standard deviation of ``data``. Draws only from the generator.
+
+    :param data: ``(n, d)`` trained observations.
+    :param scale: noise in units of the per-feature standard deviation.
+    """
+
+    def __init__(self, data: np.ndarray, scale: float = 1.0) -> None:
+        self.data = torch.as_tensor(np.asarray(data, dtype=np.float32))
+        self.std = self.data.std(0).clamp_min(1e-3)
+        self.scale = float(scale)
+
+    def __call__(self, n: int, generator: torch.Generator) -> torch.Tensor:
+        idx = torch.randint(0, len(self.data), (n,), generator=generator)
+        noise = torch.randn((n, self.data.shape[1]), generator=generator)
+        return self.data[idx] + self.scale * self.std * noise
+
+
+def make_sampler(name: str, obs: np.ndarray) -> Any:
+    """Irrelevant-state sampler ``name``; ``gaussian`` and ``mixture`` read the agent's observations."""
+    if name == "consistent":
+        return ConsistentStateSampler()
+    if name == "consistent_wide":
+        return ConsistentStateSampler(half_width=1600.0)
+    if name == "box":
+        return BoxSampler([-1.0] * OBS_DIM, [1.0] * OBS_DIM)
+    if name == "gaussian":
+        return GaussianSampler.fit(obs, widen=3.0)
+    if name == "mixture":
+        return MixtureSampler([ConsistentStateSampler(), PerturbedSampler(obs, scale=1.0)])
+    raise ValueError(f"unknown sampler {name!r}")
+
+
+def estimator_macs(setting: Setting) -> float:
+    """Scoring multiply-adds of the reliability estimators (reference + evaluator, input and features) / the policy's."""
+    total = 0
+    for width in (OBS_DIM, 64):
+        sizes = [width, *setting.hidden, setting.out]
+        total += 2 * sum(a * b for a, b in zip(sizes[:-1], sizes[1:]))
+    return total / POLICY_MACS
+
+
+def build_monitor(agent: Agent, setting: Setting, seed: int) -> ReliabilityMonitor:
+    """Reliability and RND on the agent's input and features, through the frozen Q-network."""
+    from reliability_wrapper.integrations.sb3 import make_monitor
+
+    sizes = {"hidden": setting.hidden, "out_features": setting.out}
+    est = {**sizes, "lam": setting.lam, "p": setting.p, "forget_weight": setting.forget_weight}
+    return make_monitor(agent.model, make_sampler(setting.sampler, agent.obs), estimator_kwargs=est, rnd_kwargs=sizes, seed=seed)
+
+
+def scores(mon: ReliabilityMonitor, obs: np.ndarray) -> dict[str, np.ndarray]:
+    """``{"reliability/<tap>": ..., "rnd/<tap>": ...}`` of a batch of observations."""
+    return {k: v.numpy().astype(np.float64) for k, v in mon.score(torch.as_tensor(obs)).flat().items()}
+
+
+def grid_observations() -> np.ndarray:
+    """Zero-velocity observations at the 441 grid starts, as the env's first observation."""
+    starts = grid_starts()
+    return observation_from_state(starts, np.zeros_like(starts))
+
+
+def train_and_score(cfg: Config, agent: Agent, setting: Setting, seed: int) -> dict[str, Any]:
+    """Train one monitor on the agent's stored observations; score the grid and its in-distribution states."""
+    mon = build_monitor(agent, setting, seed)
+    rng = np.random.default_rng([seed, 7])
+    id_obs = agent.obs[rng.integers(0, len(agent.obs), cfg.id_states)]
+    grid = grid_observations()
+    probe = np.concatenate([grid, id_obs, mon.sampler(cfg.id_states, torch.Generator().manual_seed(seed)).numpy()])
+    untrained = scores(mon, probe)
+    t0 = time.perf_counter()
+    for _ in range(max(1, round(setting.updates * cfg.updates_scale))):
+        mon.update(torch.as_tensor(agent.obs[rng.integers(0, len(agent.obs), cfg.batch)]))
+    seconds = time.perf_counter() - t0
+    out = {"grid": scores(mon, grid), "id": scores(mon, id_obs), "untrained": untrained, "seconds": seconds}
+    mon.detach()
+    return out
+
+
+# -- metrics ----------------------------------------------------------------------------
+def _sign(key: str) -> float:
+    return -1.0 if key.startswith("rnd/") else 1.0  # flip RND so that higher = more trusted everywhere
+
+
+def ranking_metrics(res: dict[str, Any]) -> dict[str, float]:
+    """AUROC inside-vs-outside and ring-vs-outside per score; untrained and trained ranges."""
+    starts = grid_starts()
+    inside, outside, ring = inside_arena(starts), outside_arena(starts), on_ring(starts)
+    m: dict[str, float] = {}
+    for key, s in res["grid"].items():
+        s = _sign(key) * s
+        m[f"{key}/auroc_inside_vs_outside"] = auroc(s[inside], s[outside])
+        m[f"{key}/auroc_ring_vs_outside"] = auroc(s[ring], s[outside])
+        both = np.concatenate([res["grid"][key], res["id"][key]])
+        m[f"{key}/trained_min"], m[f"{key}/trained_max"] = float(both.min()), float(both.max())
+        m[f"{key}/untrained_min"], m[f"{key}/untrained_max"] = float(res["untrained"][key].min()), float(res["untrained"][key].max())
+    m["train/seconds"] = res["seconds"]
+    return m
+
+
+def threshold(key: str, id_scores: np.ndarray, accept: float) -> float:
+    """The score that accepts ``accept`` of ``id_scores``: reliability >= t, RND uncertainty <= t."""
+    q = accept if key.startswith("rnd/") else 1.0 - accept
+    return float(np.quantile(id_scores, q))
+
+
+def transfer(key: str, t: float, id_b: np.ndarray, ood_b: np.ndarray) -> tuple[float, float]:
+    """False-accept (share of ``ood_b`` accepted) and false-reject (share of ``id_b`` rejected) at ``t``."""
+    accept = (lambda s: s <= t) if key.startswith("rnd/") else (lambda s: s >= t)
+    return float(np.mean(accept(ood_b))), float(np.mean(~accept(id_b)))
+
+
+def transfer_metrics(a: dict[str, Any], b: dict[str, Any], accept: float, pair: str) -> dict[str, float]:
+    """Threshold from A's in-distribution states, applied unchanged to B."""
+    outside = outside_arena(grid_starts())
+    m: dict[str, float] = {}
+    for key in a["id"]:
+        t = threshold(key, a["id"][key], accept)
+        fa, fr = transfer(key, t, b["id"][key], b["grid"][key][outside])
+        m[f"{key}/transfer_{pair}/threshold"] = t
+        m[f"{key}/transfer_{pair}/false_accept"], m[f"{key}/transfer_{pair}/false_reject"] = fa, fr
+    return m
+
+
+def run_setting(cfg: Config, setting: Setting, agents: dict[tuple[str, int], Agent]) -> dict[int, dict[str, float]]:
+    """Per seed: ranking metrics of the full model, and its threshold transferred to the next seed and its quadrant model."""
+    full = {s: train_and_score(cfg, agents["full", s], setting, s) for s in range(cfg.seeds)}
+    quad = {s: train_and_score(cfg, agents["quadrant", s], setting, 100 + s) for s in range(cfg.seeds)}
+    per_seed: dict[int, dict[str, float]] = {}
+    for s in range(cfg.seeds):
+        m = ranking_metrics(full[s])
+        m.update({f"quadrant/{k}": v for k, v in ranking_metrics(quad[s]).items() if "auroc" in k})
+        m.update(transfer_metrics(full[s], full[(s + 1) % cfg.seeds], cfg.accept, "seed"))
+        m.update(transfer_metrics(full[s], quad[s], cfg.accept, "quadrant"))
+        for kind in KINDS:
+            for tap in TAPS:
+                for err in ("false_accept", "false_reject"):
+                    m[f"{kind}/{tap}/transfer/{err}"] = float(np.mean([m[f"{kind}/{tap}/transfer_{p}/{err}"] for p in PAIRS]))
+        m["macs_vs_policy"] = estimator_macs(setting)
+        per_seed[s] = m
+    return per_seed
+
+
+def aggregate(per_seed: dict[int, dict[str, float]]) -> dict[str, dict[str, float]]:
+    """metric -> {mean, std, min, max, values} over seeds."""
+    out = {}
+    for key in per_seed[next(iter(per_seed))]:
+        v = np.array([m[key] for m in per_seed.values()], dtype=float)
+        out[key] = {"mean": float(v.mean()), "std": float(v.std()), "min": float(v.min()), "max": float(v.max()),
+                    "values": [float(x) for x in v]}
+    return out
+
+
+# -- tables -----------------------------------------------------------------------------
+def _cell(agg: dict[str, dict[str, float]], key: str, pct: bool = False) -> str:
+    v = agg[key]
+    return f"{100 * v['mean']:.1f} ± {100 * v['std']:.1f}" if pct else f"{v['mean']:.3f} ± {v['std']:.3f}"
+
+
+def auroc_table(agg: dict[str, dict[str, float]], n_seeds: int) -> str:
+    """AUROC per tap, reliability vs RND, with per-seed values."""
+    lines = [f"| tap | AUROC | reliability (mean ± std, {n_seeds} seeds) | RND | reliability per seed | RND per seed |",
+             "|---|---|---|---|---|---|"]
+    for tap in TAPS:
+        for what in ("inside_vs_outside", "ring_vs_outside"):
+            keys = [f"{k}/{tap}/auroc_{what}" for k in KINDS]
+            per = ["[" + ", ".join(f"{x:.3f}" for x in agg[k]["values"]) + "]" for k in keys]
+            lines.append(f"| {tap} | {what} | {_cell(agg, keys[0])} | {_cell(agg, keys[1])} | {per[0]} | {per[1]} |")
+    return "\n".join(lines)
+
+
+def transfer_table(agg: dict[str, dict[str, float]]) -> str:
+    """False-accept / false-reject (%) of a threshold taken on model A and applied to model B."""
+    lines = ["| tap | B | reliability false-accept % | reliability false-reject % | RND false-accept % | RND false-reject % "
+             "| reliability threshold per seed | RND threshold per seed |", "|---|---|---|---|---|---|---|---|"]
+    for tap in TAPS:
+        for pair in PAIRS:
+            cells = [_cell(agg, f"{k}/{tap}/transfer_{pair}/{e}", pct=True) for k in KINDS for e in ("false_accept", "false_reject")]
+            cells += ["[" + ", ".join(f"{x:.3g}" for x in agg[f"{k}/{tap}/transfer_{pair}/threshold"]["values"]) + "]" for k in KINDS]
+            lines.append(f"| {tap} | {pair} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def study_table(study: dict[str, dict[str, dict[str, float]]]) -> str:
+    """One row per setting: AUROC inside-vs-outside per tap, transfer error (both tap, mean of both pairs), cost."""
+    head = ["setting", "rel in", "rel feat", "rel both", "RND in", "RND feat", "RND both",
+            "rel FA %", "rel FR %", "RND FA %", "RND FR %", "rel untrained max", "MACs/policy", "s/seed"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, agg in study.items():
+        auc = [f"{agg[f'{k}/{t}/auroc_inside_vs_outside']['mean']:.3f}" for k in KINDS for t in TAPS]
+        tr = [f"{100 * agg[f'{k}/both/transfer/{e}']['mean']:.1f}" for k in KINDS for e in ("false_accept", "false_reject")]
+        unt = max(agg[f"reliability/{t}/untrained_max"]["max"] for t in TAPS)
+        lines.append(f"| {name} | " + " | ".join([*auc, *tr, f"{unt:g}", f"{agg['macs_vs_policy']['mean']:.2f}",
+                                                   f"{agg['train/seconds']['mean']:.0f}"]) + " |")
+    return "\n".join(lines)
+
+
+def report(study: dict[str, dict[str, dict[str, float]]], n_seeds: int) -> str:
+    """The three tables as markdown: AUROC and transfer for the reference setting, then the study."""
+    ref = next(iter(study))
+    return (f"## AUROC per tap, setting `{ref}`\n\n{auroc_table(study[ref], n_seeds)}\n\n"
+            f"## Threshold transfer, setting `{ref}` (threshold accepts the share `accept` of A's in-distribution states)\n\n"
+            f"{transfer_table(study[ref])}\n\n## Study (mean over {n_seeds} seeds; FA/FR: `both` tap, mean of seed and quadrant transfer)\n\n"
+            f"{study_table(study)}\n")
+
+
+# -- entry point --------------------------------------------------------------------------
+def parse_args(argv: list[str] | None = None) -> Config:
+    """Flags from the dataclass fields; ``--quick`` sets small budgets, explicit flags still win."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    add_dataclass_flags(parser, Config)
+    given = vars(parser.parse_args(argv))
+    cfg = Config(quick=given.get("quick", False))
+    cfg = dataclasses.replace(cfg.quick_budget() if cfg.quick else cfg, **given)
+    cfg.net_arch = tuple(int(x) for x in cfg.net_arch)
+    if cfg.settings == ("all",):
+        cfg.settings = tuple(STUDY)
+    unknown = [s for s in cfg.settings if s not in STUDY]
+    if unknown or not cfg.settings:
+        parser.error(f"--settings must name keys of STUDY ({', '.join(STUDY)}), got {', '.join(unknown) or 'none'}")
+    if cfg.seeds < 2:
+        parser.error(f"--seeds must be >= 2 (the seed transfer pairs seed s with s+1), got {cfg.seeds}")
+    if not 0.5 < cfg.accept < 1.0:
+        parser.error(f"--accept must be in (0.5, 1), got {cfg.accept}")
+    return cfg
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    """Train (or load) the DQNs, run every setting, print and log the tables; return the summary."""
+    cfg = parse_args(argv)
+    torch.set_num_threads(1)
+    logger = RunLogger(cfg.experiment, cfg.tracking_uri, run_name=f"reliability_quality-{time.strftime('%Y%m%d-%H%M%S')}")
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    with logger.parent(params=dataclasses.asdict(cfg), tags={"benchmark": "reliability_quality"}):
+        agents = {("full", s): load_or_train(cfg, s, None) for s in range(cfg.seeds)}
+        agents.update({("quadrant", s): load_or_train(cfg, s, quadrant_of(s)) for s in range(cfg.seeds)})
+        per_setting: dict[str, dict[int, dict[str, float]]] = {}
+        study: dict[str, dict[str, dict[str, float]]] = {}
+        for name in cfg.settings:
+            t0 = time.perf_counter()
+            per_setting[name] = run_setting(cfg, STUDY[name], agents)
+            study[name] = aggregate(per_setting[name])
+            print(f"[{name}] {time.perf_counter() - t0:.0f} s", flush=True)
+            with logger.child(name, dataclasses.asdict(STUDY[name])):
+                logger.metrics({k: v["mean"] for k, v in study[name].items()})
+                logger.metrics({f"{k}/std": v["std"] for k, v in study[name].items()})
+                for s, m in per_setting[name].items():
+                    logger.metrics({f"seed{s}/{k}": v for k, v in m.items()})
+        text = report(study, cfg.seeds)
+        summary = {
+            "config": dataclasses.asdict(cfg),
+            "settings": {n: dataclasses.asdict(STUDY[n]) for n in cfg.settings},
+            "seeds": {n: {str(s): m for s, m in p.items()} for n, p in per_setting.items()},
+            "aggregate": study,
+            "agents": {f"{k[0]}{k[1]}": a.name for k, a in agents.items()},
+            "ring_success": {f"{k[0]}{k[1]}": ring_success(a, None if k[0] == "full" else quadrant_of(k[1])) for k, a in agents.items()},
+            "wall_time_s": time.perf_counter() - t_start,
+            "mlflow": {"tracking_uri": cfg.tracking_uri, "parent_run_id": logger.parent_id},
+        }
+        (out / "summary.json").write_text(json.dumps(summary, indent=2))
+        (out / "tables.md").write_text(text)
+        logger.metrics({"wall_time_s": summary["wall_time_s"]})
+        logger.artifact(out / "summary.json")
+        logger.artifact(out / "tables.md")
+    print(text)
+    print("DQN greedy goal ratio from the ring:", {k: round(v, 3) for k, v in summary["ring_success"].items()})
+    print(f"wall time {summary['wall_time_s']:.0f} s; MLflow parent run {logger.parent_id} in {cfg.tracking_uri}")
+    return summary
+
+
+if __name__ == "__main__":
+    main()
