@@ -251,7 +251,7 @@ def scoring_table(cfg: Config, policy: nn.Sequential, sizes: dict[str, Any], war
     with torch.no_grad():
         for b in cfg.batch_sizes:
             obs = warm[torch.randint(0, len(warm), (b,), generator=g)]
-            fns = {name: (lambda f=f: f(obs)) for name, (f, _, _) in variants.items()}
+            fns = {name: (lambda f=f, x=obs: f(x)) for name, (f, _, _) in variants.items()}
             med = interleaved(fns, cfg.repeats, cfg.block_s)
             rows += [{"variant": name, "batch": b, "median_us": med[name] * 1e6, "ratio": med[name] / med["policy"], "mac_floor": floor,
                       "ratio_over_floor": med[name] / med["policy"] / floor, "extra_param_bytes": extra(),

@@ -45,7 +45,7 @@ def test_literal_abs_has_zero_gradient_but_ours_does_not():
     est = ReliabilityEstimator(4, seed=0)
     x = torch.randn(32, 4)
     # What a literal implementation would do: torch.abs at exactly 0 has gradient 0.
-    literal = -(est.reference(x) - est.evaluator(x)).abs().mean(1).div(1).mean()
+    literal = -(est.reference(x) - est.evaluator(x)).abs().mean(1).mean()
     literal.backward()
     assert all(float(p.grad.abs().sum()) == 0.0 for p in est.evaluator.parameters())
     est.evaluator.zero_grad()
