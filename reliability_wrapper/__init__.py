@@ -7,7 +7,7 @@ in ``[0, 1]``, exactly 0 before training. The RND baseline reports an uncertaint
 bring their own dependencies.
 """
 
-from ._validation import ReliabilityInputError
+from ._validation import ReliabilityInputError, ReliabilityUpdateError
 from ._version import __version__
 from .checkpoint import CheckpointError, load_checkpoint, read_manifest, save_checkpoint
 from .estimator import ReliabilityEstimator
@@ -29,6 +29,7 @@ __all__ = [
     "ReliabilityInputError",
     "ReliabilityMonitor",
     "ReliabilitySwitch",
+    "ReliabilityUpdateError",
     "Sampler",
     "SwitchOutput",
     "Tap",

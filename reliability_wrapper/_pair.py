@@ -1,22 +1,133 @@
-"""Plumbing shared by the two-network estimators: checks, device, one optimiser step."""
+"""Plumbing shared by the two-network estimators: checks, device, and the one guarded optimiser step.
+
+Every training path (:meth:`PairEstimator._step`, :func:`~reliability_wrapper.fused.fused_update`,
+the TorchRL loss) ends in :func:`guarded_step`, which guarantees that an update never
+leaves weights or optimiser state non-finite: a non-finite loss, non-finite gradients,
+or non-finite weights or Adam moments after the step restore the estimator exactly as
+it was before the call (weights, optimiser state, ``updates_``) and raise
+:class:`~reliability_wrapper.ReliabilityUpdateError`. Inside :func:`atomic` (what
+:meth:`ReliabilityMonitor.update` uses) a refusal by any estimator also undoes the steps
+that the other estimators took earlier in the same block.
+"""
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
+import math
+from collections.abc import Iterator
 from typing import Any
 
 import torch
 from torch import nn
 
-from ._validation import as_batch
+from ._validation import ReliabilityInputError, ReliabilityUpdateError, as_batch, check_estimator_config
 from .networks import first_parameter
 
+#: Estimator constructors call this (re-exported name): every hyper-parameter checked up front.
+check_config = check_estimator_config
 
-def check_common(in_features: Any, lr: float) -> None:
-    """Reject a bad input width or learning rate before any network is built."""
-    if not (isinstance(in_features, int) and not isinstance(in_features, bool) and in_features > 0):
-        raise ValueError(f"in_features must be a positive int, got {in_features!r}")
-    if lr <= 0:
-        raise ValueError(f"lr must be > 0, got {lr}")
+_UNDO: contextvars.ContextVar[list[_Snapshot] | None] = contextvars.ContextVar("reliability_undo", default=None)
+
+
+def _finite(tensors: list[torch.Tensor]) -> bool:
+    """Whether every value of every tensor is finite (one max-abs reduction each, one sync)."""
+    tensors = [t for t in tensors if t.is_floating_point() and t.numel()]
+    if not tensors:
+        return True
+    return bool(torch.stack([t.detach().abs().amax().float() for t in tensors]).isfinite().all())
+
+
+class _Snapshot:
+    """Copies of an estimator's trained weights and optimiser state, restorable bit for bit."""
+
+    def __init__(self, est: PairEstimator) -> None:
+        self.est = est
+        self.params = [p for g in est.optimizer.param_groups for p in g["params"]]
+        self.weights = [p.detach().clone() for p in self.params]
+        state = est.optimizer.state
+        self.state = {
+            id(p): {k: (v.clone() if isinstance(v, torch.Tensor) else v) for k, v in state[p].items()}
+            for p in self.params
+            if p in state
+        }
+        self.updates = est.updates_.clone()
+
+    def restore(self) -> None:
+        est = self.est
+        with torch.no_grad():
+            for p, w in zip(self.params, self.weights):
+                p.copy_(w)
+            est.updates_.copy_(self.updates)
+        for p in self.params:
+            saved = self.state.get(id(p))
+            if saved is None:
+                est.optimizer.state.pop(p, None)
+            else:
+                est.optimizer.state[p] = {k: (v.clone() if isinstance(v, torch.Tensor) else v) for k, v in saved.items()}
+        est.optimizer.zero_grad(set_to_none=True)
+
+
+@contextlib.contextmanager
+def atomic() -> Iterator[None]:
+    """All :func:`guarded_step` calls inside the block succeed together or are all undone.
+
+    :raises ReliabilityUpdateError: (or any other error from the block) after undoing every step.
+    """
+    outer = _UNDO.get()
+    undo: list[_Snapshot] = []
+    token = _UNDO.set(undo)
+    try:
+        yield
+    except BaseException:
+        for snap in reversed(undo):
+            snap.restore()
+        raise
+    finally:
+        _UNDO.reset(token)
+    if outer is not None:
+        outer.extend(undo)
+
+
+def guarded_step(est: PairEstimator, terms: dict[str, torch.Tensor]) -> dict[str, float]:
+    """One optimiser step on ``terms["loss"]`` that never leaves the estimator non-finite.
+
+    :param est: the estimator whose trained network (and optimiser) takes the step.
+    :param terms: ``{"loss": differentiable scalar, ...}``; every term is returned as a float.
+    :return: the terms as floats; ``est.updates_`` has grown by one.
+    :raises ReliabilityUpdateError: if the loss, the gradients, or the weights or optimiser
+        state after the step are not finite; the estimator is then exactly as before.
+    """
+    values = {k: float(v.detach()) for k, v in terms.items()}
+    what = f"{type(est).__name__}.{est.trained_name}"
+    hint = "scale or clip the observations/features (e.g. VecNormalize), or lower lr"
+    if not math.isfinite(values["loss"]):
+        raise ReliabilityUpdateError(
+            f"{what}: the loss is {values['loss']} on this batch (its values overflow the network); "
+            f"update refused, weights and optimiser state unchanged; {hint}"
+        )
+    snap = _Snapshot(est)
+    est.optimizer.zero_grad(set_to_none=True)
+    terms["loss"].backward()
+    if not _finite([p.grad for p in snap.params if p.grad is not None]):
+        snap.restore()
+        raise ReliabilityUpdateError(
+            f"{what}: non-finite gradients on this batch (loss {values['loss']}); "
+            f"update refused, weights and optimiser state unchanged; {hint}"
+        )
+    est.optimizer.step()
+    state = [v for p in snap.params for v in est.optimizer.state.get(p, {}).values() if isinstance(v, torch.Tensor)]
+    if not _finite([*snap.params, *state]):
+        snap.restore()
+        raise ReliabilityUpdateError(
+            f"{what}: the optimiser step would make weights or Adam moments non-finite; "
+            f"update refused, weights and optimiser state unchanged; {hint}"
+        )
+    est.updates_ += 1
+    undo = _UNDO.get()
+    if undo is not None:
+        undo.append(snap)
+    return values
 
 
 class PairEstimator(nn.Module):
@@ -46,10 +157,13 @@ class PairEstimator(nn.Module):
     def _check(self, x: Any, name: str = "input") -> torch.Tensor:
         return as_batch(x, features=self.in_features, dtype=self.dtype, device=self.device, name=name)
 
+    def _check_train(self, x: Any, name: str) -> torch.Tensor:
+        """A training batch: as :meth:`_check`, and never empty (a mean over no rows is NaN)."""
+        x = self._check(x, name)
+        if x.shape[0] == 0:
+            raise ReliabilityInputError(f"{name}: an update needs at least one row, got an empty batch")
+        return x
+
     def _step(self, terms: dict[str, torch.Tensor]) -> dict[str, float]:
-        """One optimiser step on ``terms["loss"]``; the frozen network never moves."""
-        self.optimizer.zero_grad(set_to_none=True)
-        terms["loss"].backward()
-        self.optimizer.step()
-        self.updates_ += 1
-        return {k: float(v.detach()) for k, v in terms.items()}
+        """One guarded optimiser step on ``terms["loss"]``; the frozen network never moves."""
+        return guarded_step(self, terms)

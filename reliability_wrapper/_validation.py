@@ -17,6 +17,8 @@ Rules (documented once, applied everywhere):
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from typing import Any
 
 import torch
@@ -88,3 +90,78 @@ def as_batch(
             x = x.clamp(-limit, limit)
         x = x.to(dtype)
     return x
+
+
+class ReliabilityUpdateError(ReliabilityInputError):
+    """A training batch that would leave an estimator's weights non-finite; nothing was changed."""
+
+
+def _is_real(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def check_number(name: str, value: Any, *, low: float = 0.0, inclusive: bool = True, high: float = math.inf) -> float:
+    """A finite real hyper-parameter in ``[low, high]`` (``(low, high]`` when not ``inclusive``).
+
+    NaN fails every comparison, so ``value < 0`` alone would let it through: the
+    finiteness test comes first.
+
+    :param name: the argument's name, for the message.
+    :param value: the value given.
+    :param low: the lower bound.
+    :param inclusive: whether ``low`` itself is allowed.
+    :param high: the upper bound (always allowed).
+    :return: ``value`` as a float.
+    :raises ValueError: for a non-number, NaN, inf, or a value out of range.
+    """
+    if not _is_real(value):
+        raise ValueError(f"{name} must be a real number, got {value!r} ({type(value).__name__})")
+    value = float(value)
+    if not math.isfinite(value):
+        raise ValueError(f"{name} must be finite, got {value}")
+    if value < low or (value == low and not inclusive) or value > high:
+        bracket = "[" if inclusive else "("
+        raise ValueError(f"{name} must be in {bracket}{low}, {high}], got {value}")
+    return value
+
+
+def check_size(name: str, value: Any) -> int:
+    """A positive int layer width (``True``, ``8.7``, ``"8"`` are refused, not rounded)."""
+    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+        raise ValueError(f"{name} must be a positive int, got {value!r} ({type(value).__name__})")
+    return int(value)
+
+
+def check_sizes(name: str, value: Any) -> tuple[int, ...]:
+    """A sequence of positive int layer widths, e.g. ``(8, 8)`` or ``[]``.
+
+    A string is refused although it is a sequence (``"16"`` would read as ``[1, 6]``).
+    """
+    if isinstance(value, (str, bytes)) or not isinstance(value, Sequence):
+        raise ValueError(f"{name} must be a sequence of positive ints such as (8, 8), got {value!r}")
+    return tuple(check_size(f"{name}[{i}]", v) for i, v in enumerate(value))
+
+
+def check_estimator_config(
+    in_features: Any,
+    hidden: Any,
+    out_features: Any,
+    lr: Any,
+    *,
+    lam: Any = 0.0,
+    p: Any = 1.0,
+    forget_weight: Any = 0.0,
+) -> tuple[int, tuple[int, ...], int]:
+    """Every hyper-parameter of an estimator, checked before any network is built.
+
+    :return: ``(in_features, hidden, out_features)`` as ints.
+    :raises ValueError: naming the first bad argument.
+    """
+    in_features = check_size("in_features", in_features)
+    sizes = check_sizes("hidden", hidden)
+    out_features = check_size("out_features", out_features)
+    check_number("lr", lr, inclusive=False)
+    check_number("lam", lam)
+    check_number("p", p, inclusive=False)
+    check_number("forget_weight", forget_weight)
+    return in_features, sizes, out_features

@@ -14,7 +14,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from ._pair import PairEstimator, check_common
+from ._pair import PairEstimator, check_config
 from .networks import DEFAULT_HIDDEN, DEFAULT_OUT, mlp, resolve_seed, seeded
 
 
@@ -109,13 +109,7 @@ class ReliabilityEstimator(PairEstimator):
         seed: int | None = None,
     ) -> None:
         super().__init__()
-        check_common(in_features, lr)
-        if lam < 0:
-            raise ValueError(f"lam must be >= 0, got {lam}")
-        if p <= 0:
-            raise ValueError(f"p must be > 0, got {p}")
-        if forget_weight < 0:
-            raise ValueError(f"forget_weight must be >= 0, got {forget_weight}")
+        in_features, hidden, out_features = check_config(in_features, hidden, out_features, lr, lam=lam, p=p, forget_weight=forget_weight)
         self.seed = resolve_seed(seed)
         custom = network is not None
         if network is None:
@@ -152,7 +146,8 @@ class ReliabilityEstimator(PairEstimator):
             (a 1-d tensor is a batch of one; float64 etc. are cast; int/bool rejected).
         :return: ``(batch,)`` tensor.
         """
-        return self(self._check(x))
+        x = self._check(x)
+        return self(x) if len(x) else x.new_zeros(0)
 
     # -- training --------------------------------------------------------------
     def regularizer(self) -> torch.Tensor:
@@ -172,8 +167,8 @@ class ReliabilityEstimator(PairEstimator):
         :param irrelevant: generated irrelevant states (reliability is lowered there).
         :return: ``{"loss", "improve", "forget", "regularizer"}``; ``loss`` is their weighted sum.
         """
-        trained = self._check(trained, "trained")
-        irrelevant = self._check(irrelevant, "irrelevant")
+        trained = self._check_train(trained, "trained")
+        irrelevant = self._check_train(irrelevant, "irrelevant")
         rel_t = softsign_distance(self.reference(trained), self.evaluator(trained), train=True)
         rel_i = softsign_distance(self.reference(irrelevant), self.evaluator(irrelevant), train=True)
         improve = -rel_t.mean()

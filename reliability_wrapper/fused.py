@@ -56,6 +56,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from ._pair import guarded_step
 from ._validation import as_batch
 from .estimator import ReliabilityEstimator, softsign_distance
 from .networks import ACTIVATIONS
@@ -332,8 +333,8 @@ def fused_update(est: ReliabilityEstimator, trained: Any, irrelevant: Any) -> di
     :param irrelevant: generated irrelevant states.
     :return: the loss terms as floats, as :meth:`ReliabilityEstimator.update`.
     """
-    t = est._check(trained, "trained")
-    i = est._check(irrelevant, "irrelevant")
+    t = est._check_train(trained, "trained")
+    i = est._check_train(irrelevant, "irrelevant")
     x = torch.cat([t, i])
     with torch.no_grad():
         ref = est.reference(x)
@@ -343,9 +344,4 @@ def fused_update(est: ReliabilityEstimator, trained: Any, irrelevant: Any) -> di
     forget = rel[n:].mean()
     reg = est.regularizer()
     loss = improve + est.config["forget_weight"] * forget + reg
-    est.optimizer.zero_grad(set_to_none=True)
-    loss.backward()
-    est.optimizer.step()
-    est.updates_ += 1
-    terms = {"loss": loss, "improve": improve, "forget": forget, "regularizer": reg}
-    return {k: float(v.detach()) for k, v in terms.items()}
+    return guarded_step(est, {"loss": loss, "improve": improve, "forget": forget, "regularizer": reg})

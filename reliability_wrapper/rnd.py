@@ -12,7 +12,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from ._pair import PairEstimator, check_common
+from ._pair import PairEstimator, check_config
 from .networks import DEFAULT_HIDDEN, DEFAULT_OUT, mlp, resolve_seed, seeded
 
 
@@ -55,7 +55,7 @@ class RNDEstimator(PairEstimator):
         seed: int | None = None,
     ) -> None:
         super().__init__()
-        check_common(in_features, lr)
+        in_features, hidden, out_features = check_config(in_features, hidden, out_features, lr)
         self.seed = resolve_seed(seed)
         custom = target is not None or predictor is not None
         if (target is None) != (predictor is None):
@@ -96,7 +96,7 @@ class RNDEstimator(PairEstimator):
 
     def loss(self, trained: Any) -> dict[str, torch.Tensor]:
         """The predictor's distillation loss on trained states: ``{"loss"}``."""
-        return {"loss": self(self._check(trained, "trained")).mean()}
+        return {"loss": self(self._check_train(trained, "trained")).mean()}
 
     def update(self, trained: Any) -> dict[str, float]:
         """Take one Adam step on the predictor; the target never changes.

@@ -23,7 +23,7 @@ from reliability_wrapper import (
     read_manifest,
     save_checkpoint,
 )
-from reliability_wrapper.checkpoint import _digest, _frozen_names
+from reliability_wrapper.checkpoint import _digest, _frozen_names, _manifest_digest
 
 X = torch.randn(64, 4, generator=torch.Generator().manual_seed(0))
 
@@ -45,6 +45,7 @@ def _rewrite(path, tensors=None, manifest_edit=None, keep_hashes=False):
         manifest_edit(manifest)
     if not keep_hashes:
         manifest["tensors_sha256"] = _digest(data)
+        manifest["manifest_sha256"] = _manifest_digest(manifest)
     save_file(data, str(path), metadata={"manifest": json.dumps(manifest)})
 
 
@@ -64,7 +65,7 @@ def test_manifest_records_format_config_and_verified_hashes(tmp_path):
     est = _trained_estimator()
     path = save_checkpoint(est, tmp_path / "est.safetensors")
     m = read_manifest(path)
-    assert m["format"] == "reliability_wrapper.checkpoint" and m["format_version"] == 1
+    assert m["format"] == "reliability_wrapper.checkpoint" and m["format_version"] == 2
     assert m["kind"] == "ReliabilityEstimator" and m["config"]["hidden"] == [64, 64]
     assert m["library_version"] and m["torch_version"] == torch.__version__
     ref = {f"reference.{k}": v for k, v in est.reference.state_dict().items()}
@@ -122,7 +123,7 @@ def test_other_architecture_newer_format_and_wrong_kind(tmp_path):
     with pytest.raises(CheckpointError, match="not a RNDEstimator"):
         load_checkpoint(path, into=RNDEstimator(4))
     _rewrite(path, manifest_edit=lambda m: m.update(format_version=99))
-    with pytest.raises(CheckpointError, match="format version 99, newer than this library's 1"):
+    with pytest.raises(CheckpointError, match="format version 99, newer than this library's 2"):
         load_checkpoint(path)
 
 
