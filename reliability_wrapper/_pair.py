@@ -161,7 +161,7 @@ class PairEstimator(nn.Module):
         """A training batch: as :meth:`_check`, and never empty (a mean over no rows is NaN)."""
         x = self._check(x, name)
         if x.shape[0] == 0:
-            raise ReliabilityInputError(f"{name}: an update needs at least one row, got an empty batch")
+            raise ReliabilityInputError(f"{name}: an update needs a non-empty batch, got shape {tuple(x.shape)}")
         return x
 
     def _step(self, terms: dict[str, torch.Tensor]) -> dict[str, float]:

@@ -18,6 +18,7 @@ from ._validation import ReliabilityInputError
 from .estimator import ReliabilityEstimator
 from .fused import FusedScorer, all_finite, fused_update
 from .rnd import RNDEstimator
+from ._pair import atomic
 from .samplers import Sampler, as_sampler, draw
 from .taps import TapSet, TapSpec, input_of
 
@@ -49,6 +50,15 @@ def _with_both(scores: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     if len(scores) > 1:
         scores[BOTH] = torch.stack(list(scores.values())).mean(0)
     return scores
+
+
+@contextlib.contextmanager
+def _naming(where: str) -> Iterator[None]:
+    """Prefix an estimator's input or update error with the tap it belongs to."""
+    try:
+        yield
+    except ReliabilityInputError as exc:
+        raise type(exc)(f"{where}: {exc}") from exc
 
 
 def _flatten(x: torch.Tensor) -> torch.Tensor:
@@ -104,20 +114,23 @@ class ReliabilityMonitor(nn.Module):
         self.generator = torch.Generator().manual_seed(self.seed)
         self.taps = TapSet(taps if taps is not None else {"input": input_of(policy)}).attach()
         try:
-            probe = example if example is not None else draw(self.sampler, 2, torch.Generator().manual_seed(self.seed))
+            probe = example if example is not None else self._draw(2, torch.Generator().manual_seed(self.seed))
+            probe = torch.as_tensor(probe) if not isinstance(probe, torch.Tensor) else probe
+            #: shape of one observation (from the sampler's draws or ``example``); batches must match it
+            self.obs_shape = tuple(probe.shape[1:])
             with torch.no_grad(), self._eval_mode():
                 _, feats = self._run(self._to_policy(probe))
+            self.feature_sizes = {name: int(_flatten(f).shape[-1]) for name, f in feats.items()}
+            ekw, rkw = dict(estimator_kwargs or {}), dict(rnd_kwargs or {})
+            self.reliability = nn.ModuleDict()
+            self.rnd = nn.ModuleDict()
+            for i, (name, size) in enumerate(self.feature_sizes.items()):
+                self.reliability[name] = ReliabilityEstimator(size, **{"seed": self.seed + i, **ekw})
+                if rnd:
+                    self.rnd[name] = RNDEstimator(size, **{"seed": self.seed + 1000 + i, **rkw})
         except BaseException:
             self.taps.detach()
             raise
-        self.feature_sizes = {name: int(_flatten(f).shape[-1]) for name, f in feats.items()}
-        ekw, rkw = dict(estimator_kwargs or {}), dict(rnd_kwargs or {})
-        self.reliability = nn.ModuleDict()
-        self.rnd = nn.ModuleDict()
-        for i, (name, size) in enumerate(self.feature_sizes.items()):
-            self.reliability[name] = ReliabilityEstimator(size, **{"seed": self.seed + i, **ekw})
-            if rnd:
-                self.rnd[name] = RNDEstimator(size, **{"seed": self.seed + 1000 + i, **rkw})
         self.to(feats[next(iter(feats))].device)
         self.fused = bool(fused)
         self._scorer = FusedScorer(self.reliability, self.rnd)
@@ -132,6 +145,39 @@ class ReliabilityMonitor(nn.Module):
         finally:
             for m, mode in was:
                 m.training = mode
+
+    def _draw(self, n: int, generator: torch.Generator) -> torch.Tensor:
+        """``n`` sampler draws, checked: a sampler's NaN is the sampler's fault, not the caller's."""
+        x = draw(self.sampler, n, generator)
+        if not all_finite(x):
+            bad = int((~torch.isfinite(x.reshape(n, -1)).all(1)).sum())
+            raise ReliabilityInputError(f"sampler {self.sampler!r} returned NaN or inf in {bad} of {n} rows; fix the sampler")
+        return x
+
+    def _observations(self, obs: Any, name: str = "observations", *, train: bool = False) -> torch.Tensor:
+        """``obs`` as a ``(batch, *obs_shape)`` floating tensor (numpy and sequences converted).
+
+        :raises ReliabilityInputError: on an unconvertible, non-floating, wrongly shaped or
+            (for training) empty batch.
+        """
+        if not isinstance(obs, torch.Tensor):
+            try:
+                obs = torch.as_tensor(obs)
+            except (TypeError, ValueError, RuntimeError) as exc:
+                raise ReliabilityInputError(f"{name}: cannot convert {type(obs).__name__} to a tensor ({exc})") from exc
+        if not obs.is_floating_point():
+            raise ReliabilityInputError(
+                f"{name}: expected floating-point observations (as the sampler returns), got dtype {obs.dtype}; "
+                "cast them explicitly (e.g. obs.float()) if the values are meant as observations"
+            )
+        batched = obs.dim() == len(self.obs_shape) + 1 and tuple(obs.shape[1:]) == self.obs_shape
+        if not batched and not (not train and tuple(obs.shape) == self.obs_shape):
+            raise ReliabilityInputError(
+                f"{name}: expected a batch of shape (batch, {', '.join(map(str, self.obs_shape))}), got shape {tuple(obs.shape)}"
+            )
+        if train and obs.shape[0] == 0:
+            raise ReliabilityInputError(f"{name}: an update needs a non-empty batch, got shape {tuple(obs.shape)}")
+        return obs
 
     def _to_policy(self, obs: torch.Tensor) -> torch.Tensor:
         p = next(self.policy.parameters(), None)
@@ -158,7 +204,7 @@ class ReliabilityMonitor(nn.Module):
     @torch.no_grad()
     def score_features(self, features: Mapping[str, torch.Tensor]) -> MonitorOutput:
         """Scores of captured features (see :meth:`capture`); ``output`` is ``None``."""
-        if self.fused:
+        if self.fused and all(f.shape[0] > 0 for f in features.values()):  # empty batches: unfused path
             scores = self._scorer(features)
             if scores is not None:  # None: untrained (exact 0 needs the unfused path) or not fusable
                 return MonitorOutput(None, *scores)
@@ -167,13 +213,19 @@ class ReliabilityMonitor(nn.Module):
         return MonitorOutput(None, _with_both(rel), _with_both(unc))
 
     def score(self, obs: Any) -> MonitorOutput:
-        """Run the policy once on ``obs`` and score every tap from that one pass.
+        """Run the policy once on ``obs``, in eval mode, and score every tap from that one pass.
 
-        :param obs: an observation batch as the policy takes it.
+        The policy runs in eval mode (as in :meth:`update`, and as SB3's ``predict`` does),
+        so dropout does not draw and BatchNorm's running statistics do not move; each
+        module's training flag is restored afterwards. An empty batch gives empty scores.
+
+        :param obs: a ``(batch, *obs_shape)`` floating batch (numpy accepted; one unbatched
+            observation is scored as a batch of one).
         :return: the policy output with reliability (and RND uncertainty) per tap and ``"both"``.
+        :raises ReliabilityInputError: on a non-floating, wrongly shaped or non-finite batch.
         """
-        with torch.no_grad():
-            out, feats = self._run(self._to_policy(torch.as_tensor(obs) if not isinstance(obs, torch.Tensor) else obs))
+        with torch.no_grad(), self._eval_mode():
+            out, feats = self._run(self._to_policy(self._observations(obs)))
         scores = self.score_features(feats)
         scores.output = out
         return scores
@@ -181,8 +233,13 @@ class ReliabilityMonitor(nn.Module):
     # -- training ----------------------------------------------------------------
     def features(self, obs: torch.Tensor) -> dict[str, torch.Tensor]:
         """Tap features of ``obs`` from the policy's current weights (eval mode, no grad)."""
+        obs = self._observations(obs)
         with torch.no_grad(), self._eval_mode():
             return {k: _flatten(v) for k, v in self._run(self._to_policy(obs))[1].items()}
+
+    def irrelevant_like(self, obs: torch.Tensor) -> torch.Tensor:
+        """As many sampler draws as ``obs`` has rows (monitor's generator), on its device and dtype."""
+        return self._draw(obs.shape[0], self.generator).to(device=obs.device, dtype=obs.dtype)
 
     def update(self, obs: torch.Tensor, irrelevant: torch.Tensor | None = None) -> dict[str, float]:
         """One update of every estimator from a batch of trained observations.
@@ -190,23 +247,34 @@ class ReliabilityMonitor(nn.Module):
         Trained features come from ``obs``, irrelevant ones from as many sampler draws
         (or ``irrelevant``) passed through the same policy, in one forward pass.
 
+        All estimators update together or not at all: if one refuses its step (a batch
+        whose values overflow its networks, see :func:`~reliability_wrapper._pair.guarded_step`),
+        the steps the others took in this call are undone and the error names the tap.
+
+        :param obs: ``(batch, *obs_shape)`` floating observations the policy was trained on.
+        :param irrelevant: ``(m, *obs_shape)`` irrelevant observations; default ``batch`` sampler draws.
         :return: ``{"reliability/<tap>/<term>": float, "rnd/<tap>/loss": float}``.
+        :raises ReliabilityInputError: on a bad batch (:class:`~reliability_wrapper.ReliabilityUpdateError`
+            when a step was refused); the estimators are then unchanged.
         """
-        obs = torch.as_tensor(obs) if not isinstance(obs, torch.Tensor) else obs
-        if obs.dim() == 0 or obs.shape[0] == 0:
-            raise ReliabilityInputError(f"update needs a non-empty batch of observations, got shape {tuple(obs.shape)}")
+        obs = self._observations(obs, train=True)
         if irrelevant is None:
-            irrelevant = draw(self.sampler, obs.shape[0], self.generator)
-        irrelevant = irrelevant.to(device=obs.device, dtype=obs.dtype) if obs.is_floating_point() else irrelevant
+            irrelevant = self.irrelevant_like(obs)
+        else:
+            irrelevant = self._observations(irrelevant, "irrelevant", train=True).to(device=obs.device, dtype=obs.dtype)
         n = obs.shape[0]
         feats = self.features(torch.cat([obs, irrelevant]))
         logs: dict[str, float] = {}
-        for name, est in self.reliability.items():
-            f = feats[name]
-            for term, value in (fused_update(est, f[:n], f[n:]) if self.fused else est.update(f[:n], f[n:])).items():
-                logs[f"reliability/{name}/{term}"] = value
-        for name, est in self.rnd.items():
-            logs[f"rnd/{name}/loss"] = est.update(feats[name][:n])["loss"]
+        with atomic():
+            for name, est in self.reliability.items():
+                f = feats[name]
+                with _naming(f"reliability/{name}"):
+                    terms = fused_update(est, f[:n], f[n:]) if self.fused else est.update(f[:n], f[n:])
+                for term, value in terms.items():
+                    logs[f"reliability/{name}/{term}"] = value
+            for name, est in self.rnd.items():
+                with _naming(f"rnd/{name}"):
+                    logs[f"rnd/{name}/loss"] = est.update(feats[name][:n])["loss"]
         return logs
 
     def config_dict(self) -> dict[str, Any]:

@@ -55,10 +55,19 @@ def _pick(scores: dict[str, torch.Tensor], key: str, kind: str) -> torch.Tensor:
     return scores[key]
 
 
-def choose(values: torch.Tensor) -> torch.Tensor:
-    """Index of the best column per row, with the module's tie and NaN rule."""
-    if values.dim() != 2 or values.shape[1] == 0:
-        raise ValueError(f"expected (batch, N>0) criterion values, got shape {tuple(values.shape)}")
+def choose(values: torch.Tensor, expect: tuple[int, int] | None = None) -> torch.Tensor:
+    """Index of the best column per row, with the module's tie and NaN rule.
+
+    :param values: ``(batch, N)`` criterion values.
+    :param expect: the ``(batch, N)`` shape the values must have: a criterion returning one
+        row for a batch of five must fail, not have row 0's choice applied to all five.
+    :raises ValueError: for values of another shape.
+    """
+    if not isinstance(values, torch.Tensor):
+        raise TypeError(f"a criterion must return a (batch, N) tensor, got {type(values).__name__}")
+    if values.dim() != 2 or values.shape[1] == 0 or (expect is not None and tuple(values.shape) != tuple(expect)):
+        want = f"({expect[0]}, {expect[1]})" if expect is not None else "(batch, N>0)"
+        raise ValueError(f"expected {want} criterion values (one row per state, one column per policy), got shape {tuple(values.shape)}")
     v = values.to(torch.float64)
     v = torch.where(torch.isnan(v), torch.full_like(v, -torch.inf), v)
     # torch.argmax returns the first maximal index; an all -inf row thus gives 0.
@@ -117,8 +126,9 @@ class ReliabilitySwitch:
         :return: actions, chosen indices, the ``(batch, N)`` values and every policy's scores.
         """
         outputs = [m.score(obs) for m in self.monitors]
-        values = self.criterion(outputs)
-        index = choose(values)
         actions = torch.stack([torch.as_tensor(self.act(o.output)) for o in outputs])  # (N, batch, ...)
-        rows = torch.arange(actions.shape[1], device=actions.device)
-        return SwitchOutput(actions[index.to(actions.device), rows], index, values, outputs)
+        values = self.criterion(outputs)
+        rows = next(iter(outputs[0].reliability.values())).shape[0]
+        index = choose(values, (rows, len(self.monitors)))
+        at = torch.arange(rows, device=actions.device)
+        return SwitchOutput(actions[index.to(actions.device), at], index, values, outputs)

@@ -8,6 +8,7 @@ own training passes and target-network passes run through it untouched.
 from __future__ import annotations
 
 import contextlib
+import weakref
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -78,13 +79,18 @@ class Tap:
     def attach(self) -> None:
         if self._handle is not None:
             return
+        hook = _Hook(self)
         if self.spec.point == "input":
-            self._handle = self.spec.module.register_forward_pre_hook(self._pre_hook, with_kwargs=True)
+            self._handle = self.spec.module.register_forward_pre_hook(hook, with_kwargs=True)
         else:
-            self._handle = self.spec.module.register_forward_hook(self._post_hook)
+            self._handle = self.spec.module.register_forward_hook(hook)
+        # The module holds the hook, the hook only a weak reference to this tap: when the
+        # tap (its monitor) is garbage-collected without detach(), the hook goes with it.
+        self._finalizer = weakref.finalize(self, self._handle.remove)
 
     def detach(self) -> None:
         if self._handle is not None:
+            self._finalizer.detach()
             self._handle.remove()
             self._handle = None
 
@@ -118,6 +124,47 @@ class Tap:
         self._armed = False
         value, self._value = self._value, None
         return value
+
+
+class _Hook:
+    """The callable registered on the module: forwards to its tap while the tap lives.
+
+    It holds the tap weakly, so a dropped monitor's hooks cannot keep it alive, and it is
+    inert (does nothing) once the tap is gone or detached. ``copy.deepcopy`` or pickling of
+    the watched policy gives an inert hook that removes itself on its first call: a copy
+    never carries a live tap of the original.
+    """
+
+    __slots__ = ("__weakref__", "tap")
+
+    def __init__(self, tap: Tap | None) -> None:
+        self.tap = weakref.ref(tap) if tap is not None else None
+
+    def __call__(self, module: nn.Module, *args: Any) -> None:
+        tap = self.tap() if self.tap is not None else None
+        if tap is None or tap._handle is None:
+            _remove_hook(module, self)
+            return
+        if tap.spec.point == "input":
+            tap._pre_hook(module, *args)
+        else:
+            tap._post_hook(module, *args)
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> _Hook:
+        return _Hook(None)
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return (_Hook, (None,))
+
+
+def _remove_hook(module: nn.Module, hook: _Hook) -> None:
+    """Drop an inert hook from ``module``'s hook tables (torch iterates over a copy of them)."""
+    for table in ("_forward_pre_hooks", "_forward_hooks"):
+        hooks = getattr(module, table, {})
+        for key in [k for k, h in hooks.items() if h is hook]:
+            del hooks[key]
+            for extra in ("_forward_pre_hooks_with_kwargs", "_forward_hooks_with_kwargs", "_forward_hooks_always_called"):
+                getattr(module, extra, {}).pop(key, None)
 
 
 class TapSet:

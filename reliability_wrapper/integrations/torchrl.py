@@ -37,6 +37,8 @@ except ImportError as exc:  # pragma: no cover - exercised only without TorchRL
         "reliability_wrapper.integrations.torchrl needs torchrl and tensordict: pip install 'reliability-wrapper[torchrl]'"
     ) from exc
 
+from .._pair import atomic, guarded_step
+from .._validation import ReliabilityInputError
 from ..monitor import BOTH, ReliabilityMonitor
 from ..samplers import Sampler
 from ..switch import Criterion, by_reliability, choose
@@ -186,7 +188,10 @@ class ReliabilityLoss(LossModule):
         if obs is None:
             keys = list(tensordict.keys(True))
             raise KeyError(f"no {self.observation_key!r} in the sample (keys: {keys}); pass observation_key=")
-        return obs.reshape(-1, *obs.shape[tensordict.batch_dims:])
+        obs = obs.reshape(-1, *obs.shape[tensordict.batch_dims:])
+        if obs.shape[0] == 0:
+            raise ReliabilityInputError(f"{self.observation_key!r}: an update needs a non-empty replay sample, got an empty one")
+        return obs
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Loss terms of one replay batch; also ``reliability_trained_<tap>`` (mean, detached).
@@ -196,7 +201,7 @@ class ReliabilityLoss(LossModule):
         """
         monitor = self.monitor
         obs = self._observations(tensordict)
-        irrelevant = monitor.sampler(obs.shape[0], monitor.generator).to(device=obs.device, dtype=obs.dtype)
+        irrelevant = monitor.irrelevant_like(obs)
         feats = monitor.features(torch.cat([obs, irrelevant]))
         n, out = obs.shape[0], {}
         for name, est in monitor.reliability.items():
@@ -214,12 +219,9 @@ class ReliabilityLoss(LossModule):
         """
         losses = self(tensordict)
         ests = [*self.monitor.reliability.values(), *self.monitor.rnd.values()]
-        for est in ests:
-            est.optimizer.zero_grad(set_to_none=True)
-        sum(losses[k] for k in self.out_keys).backward()
-        for est in ests:
-            est.optimizer.step()
-            est.updates_ += 1
+        with atomic():  # the guarded step of every training path; all estimators or none
+            for est, key in zip(ests, self.out_keys):
+                guarded_step(est, {"loss": losses[key]})
         return {k: float(v.detach()) for k, v in losses.items()}
 
 
@@ -277,7 +279,7 @@ class ReliabilitySwitchModule(TensorDictModuleBase):
             runs.append(td)
             outputs.append(scores)
         values = self.criterion(outputs)
-        index = choose(values)
+        index = choose(values, (flat.shape[0], len(self.policies)))
         rows = torch.arange(flat.shape[0], device=index.device)
         for key in self.copy_keys:
             stacked = torch.stack([td.get(key) for td in runs])  # (N, batch, ...)
