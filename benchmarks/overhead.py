@@ -278,7 +278,7 @@ def sb3_rows(cfg: Config, sizes: dict[str, Any], warm: torch.Tensor) -> list[dic
     obs = warm[0].numpy()
 
     def via(rnd: bool, fused: bool) -> Callable[[], Any]:
-        return lambda: (setattr(wrapped[rnd].monitor, "fused", fused), wrapped[rnd].predict(obs))
+        return lambda: (setattr(wrapped[rnd].monitor, "fused", fused), wrapped[rnd].predict(obs, deterministic=True))
 
     fns = {"sb3 predict": lambda: model.predict(obs, deterministic=True), "sb3 + reliability unfused": via(False, False),
            "sb3 + reliability fused": via(False, True), "sb3 + reliability+rnd fused": via(True, True)}

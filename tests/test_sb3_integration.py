@@ -73,7 +73,7 @@ def test_callback_trains_without_changing_the_agent(name: str, tmp_path) -> None
     model = build(name)
     reliable = wrap(model)
     obs = observations(model)
-    before = reliable.predict(obs)[2]["reliability"]
+    before = reliable.predict(obs, deterministic=True)[2]["reliability"]
     assert all(np.all(v == 0.0) for v in before.values()), "untrained reliability must be exactly 0"
     model.set_logger(configure(str(tmp_path), ["csv"]))
     callback = reliable.callback(batch_size=64, train_freq=2)
@@ -90,7 +90,7 @@ def test_callback_trains_without_changing_the_agent(name: str, tmp_path) -> None
     assert callback.updates >= STEPS // (2 * 2) - 1
     for est in [*reliable.monitor.reliability.values(), *reliable.monitor.rnd.values()]:
         assert int(est.updates_) == callback.updates
-    after = reliable.predict(obs)[2]["reliability"]
+    after = reliable.predict(obs, deterministic=True)[2]["reliability"]
     for tap, value in after.items():
         assert value.shape == (2,) and np.all((value >= 0) & (value <= 1)), (tap, value)
     assert after["both"].mean() > 0.0
@@ -110,7 +110,7 @@ def test_hooks_capture_only_when_asked(name: str) -> None:
     model.learn(STEPS, callback=callback)
     obs = observations(model)
     for _ in range(3):
-        reliable.predict(obs)
+        reliable.predict(obs, deterministic=True)
     for tap in reliable.monitor.taps.taps.values():
         # One probe pass at construction, one per update, one per predict: nothing else.
         assert tap.captures == 1 + callback.updates + 3
@@ -133,12 +133,12 @@ def test_predict_bit_identical_and_save_load(name: str, tmp_path) -> None:
     assert zip_path.name == "agent.zip" and side == monitor_path(zip_path) and side.name == "agent.reliability.safetensors"
     unhooked = ALGOS[name].load(zip_path, device="cpu")  # the plain zip stays loadable by SB3 alone
 
-    action, _, info = reliable.predict(obs)
+    action, _, info = reliable.predict(obs, deterministic=True)
     for other in (model.predict(obs, deterministic=True)[0], unhooked.predict(obs, deterministic=True)[0]):
         assert action.dtype == other.dtype and np.array_equal(action, other)
 
     loaded = ReliableModel.load(tmp_path / "agent", ALGOS[name], sampler_for(model), device="cpu")
-    action2, _, info2 = loaded.predict(obs)
+    action2, _, info2 = loaded.predict(obs, deterministic=True)
     assert np.array_equal(action, action2)
     for kind in ("reliability", "uncertainty"):
         assert info[kind].keys() == info2[kind].keys() == {"input", "features", "both"}

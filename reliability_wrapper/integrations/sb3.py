@@ -38,7 +38,8 @@ except ImportError as exc:  # pragma: no cover - exercised only without SB3
         "reliability_wrapper.integrations.sb3 needs stable-baselines3: pip install 'reliability-wrapper[sb3]'"
     ) from exc
 
-from ..checkpoint import load_checkpoint, read_manifest, save_checkpoint
+from .._validation import ReliabilityInputError
+from ..checkpoint import CheckpointError, load_checkpoint, read_manifest, save_checkpoint, state_digest
 from ..monitor import ReliabilityMonitor
 from ..samplers import BoxSampler, Sampler
 from ..taps import TapSpec, as_spec, input_of, output_of
@@ -231,13 +232,23 @@ class ReliabilityCallback(BaseCallback):
         return buf.observations, buf.buffer_size if buf.full else buf.pos
 
     def sample(self) -> torch.Tensor | None:
-        """``batch_size`` buffer observations as the policy's tensor, or ``None`` if the buffer is empty."""
+        """``batch_size`` buffer observations as the policy sees them, or ``None`` if the buffer is empty.
+
+        With ``VecNormalize`` the policy sees normalised observations: a replay buffer holds
+        the raw ones (SB3 normalises them when it samples), so they are normalised here with
+        the agent's current statistics (``model.get_vec_normalize_env()``); a rollout buffer
+        already holds what the policy saw.
+        """
         obs, filled = self._buffer()
         if filled == 0:
             return None
         rows = self.rng.integers(0, filled, size=self.batch_size)
         envs = self.rng.integers(0, obs.shape[1], size=self.batch_size)
-        return self.model.policy.obs_to_tensor(obs[rows, envs])[0]
+        batch = obs[rows, envs]
+        vec_normalize = self.model.get_vec_normalize_env()
+        if vec_normalize is not None and isinstance(getattr(self.model, "replay_buffer", None), ReplayBuffer):
+            batch = vec_normalize.normalize_obs(batch)
+        return self.model.policy.obs_to_tensor(batch)[0]
 
     def _on_step(self) -> bool:
         if self.num_timesteps < self.learning_starts:
@@ -287,23 +298,33 @@ class ReliableModel:
         observation: np.ndarray,
         state: tuple[np.ndarray, ...] | None = None,
         episode_start: np.ndarray | None = None,
-        deterministic: bool = True,
+        deterministic: bool = False,
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None, dict[str, dict[str, np.ndarray]]]:
-        """``model.predict`` plus scores: the action is bit-identical to the unwrapped agent's.
+        """``model.predict`` plus scores, with SB3's signature and defaults.
 
-        The taps capture inside ``model.predict``'s own forward pass. DQN with
+        ``model.predict`` runs exactly once, with the same arguments, so the action is the
+        one the unwrapped agent returns from the same random state (bit-identical when
+        ``deterministic=True``; with ``False`` it draws from torch's and numpy's global
+        streams exactly as SB3 does). The taps capture inside that forward pass. DQN with
         ``deterministic=False`` may act at random without running the network; it then gets
-        one extra monitor pass (SB3 draws its epsilon from numpy's global stream as usual).
+        one extra monitor pass, which draws nothing. Observations are checked before
+        ``model.predict`` runs, so NaN or inf gets this library's error for every algorithm.
 
         :param observation: one observation or a VecEnv batch ``(n_envs, *obs_shape)``.
         :param state: recurrent state, passed through.
         :param episode_start: passed through.
-        :param deterministic: passed through.
+        :param deterministic: passed through (SB3's default, ``False``).
         :return: ``(action, state, info)`` with ``info["reliability"][tap]`` (higher = more
             trustworthy) and ``info["uncertainty"][tap]`` (RND, higher = less known), each
             ``(n_envs,)`` for a batch and a 0-d array for a single observation.
         """
         obs_tensor, vectorized = self.model.policy.obs_to_tensor(observation)
+        if isinstance(obs_tensor, torch.Tensor) and obs_tensor.is_floating_point() and not bool(torch.isfinite(obs_tensor).all()):
+            bad = int((~torch.isfinite(obs_tensor.reshape(len(obs_tensor), -1)).all(1)).sum())
+            raise ReliabilityInputError(
+                f"observation: {bad} of {len(obs_tensor)} rows contain NaN or inf; the agent's action and its "
+                "reliability are undefined there"
+            )
         if isinstance(self.model, DQN) and not deterministic:
             action, state = self.model.predict(observation, state, episode_start, deterministic)
             scores = self.monitor.score(obs_tensor)
@@ -352,17 +373,29 @@ class ReliableModel:
         zip_path = _zip(path)
         model = algo.load(zip_path, env=env, **load_kwargs)
         side = monitor_path(zip_path)
-        config = read_manifest(side)["config"]
-        monitor = make_monitor(
-            model,
-            sampler,
-            taps=taps(model) if taps is not None else None,
-            rnd=bool(config["rnd"]),
-            estimator_kwargs=_kwargs(config["reliability"]),
-            rnd_kwargs=_kwargs(config["rnd"]) if config["rnd"] else None,
-            seed=int(config["seed"]),
-        )
-        load_monitor(zip_path, monitor)
+        manifest = read_manifest(side)
+        binding = {"policy_sha256": state_digest(model.policy)}
+        if manifest.get("bound") != binding:
+            raise CheckpointError(
+                f"{side} was not saved with {zip_path}: it belongs to a policy with other weights "
+                f"(recorded {manifest.get('bound')}, this agent {binding}); save both again with ReliableModel.save"
+            )
+        try:
+            config = manifest["config"]
+            settings = {
+                "rnd": bool(config["rnd"]),
+                "estimator_kwargs": _kwargs(config["reliability"]),
+                "rnd_kwargs": _kwargs(config["rnd"]) if config["rnd"] else None,
+                "seed": int(config["seed"]),
+            }
+        except (KeyError, TypeError, ValueError, AttributeError, StopIteration) as exc:
+            raise CheckpointError(f"{side}: its manifest cannot configure a monitor ({type(exc).__name__}: {exc})") from exc
+        monitor = make_monitor(model, sampler, taps=taps(model) if taps is not None else None, **settings)
+        try:
+            load_monitor(zip_path, monitor)
+        except BaseException:
+            monitor.detach()
+            raise
         return cls(model, monitor=monitor)
 
 
@@ -382,16 +415,29 @@ def monitor_path(model_path: str | os.PathLike[str]) -> Path:
     return zip_path.with_name(zip_path.name[: -len(".zip")] + SUFFIX)
 
 
+def _binding(monitor: ReliabilityMonitor) -> dict[str, str]:
+    """What ties a sidecar to its agent: the SHA-256 of the policy's weights when it was saved."""
+    return {"policy_sha256": state_digest(monitor.policy)}
+
+
 def save_monitor(monitor: ReliabilityMonitor, model_path: str | os.PathLike[str]) -> Path:
-    """Save the monitor's estimators beside the SB3 zip ``model_path``.
+    """Save the monitor's estimators beside the SB3 zip ``model_path``, bound to the policy's weights.
+
+    The manifest records the SHA-256 of ``monitor.policy``'s ``state_dict``; a load refuses
+    the file for a policy with other weights (another agent's sidecar, or a zip saved again
+    after more training without its sidecar).
 
     :return: the checkpoint path.
     """
-    return save_checkpoint(monitor, monitor_path(model_path))
+    return save_checkpoint(monitor, monitor_path(model_path), bind=_binding(monitor))
 
 
 def load_monitor(model_path: str | os.PathLike[str], into: ReliabilityMonitor) -> ReliabilityMonitor:
-    """Load the estimators saved beside the SB3 zip ``model_path`` into ``into`` (hashes verified)."""
-    loaded = load_checkpoint(monitor_path(model_path), into=into)
+    """Load the estimators saved beside the SB3 zip ``model_path`` into ``into`` (hashes verified).
+
+    :raises CheckpointError: if the file is damaged, or was saved for a policy whose weights
+        differ from ``into.policy``'s.
+    """
+    loaded = load_checkpoint(monitor_path(model_path), into=into, bind=_binding(into))
     assert isinstance(loaded, ReliabilityMonitor)
     return loaded
