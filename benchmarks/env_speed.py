@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 
-from reliability_wrapper.envs import N_ACTIONS, PointMassGoalEnv, PointMassVecEnv
+from reliability_wrapper.pointmass import N_ACTIONS, PointMassGoalEnv, PointMassVecEnv
 
 
 @dataclass

@@ -1,4 +1,4 @@
-"""Run-time overhead of reliability on the point-mass Q-network (issue 6).
+"""Run-time overhead of reliability on the point-mass Q-network.
 
 Interleaved, medians over repeats, at batch 1, 64, 1024: the policy alone; + reliability
 on input and features (unfused, fused); + RND; + both; 5 Q-networks and 5 Q-heads on a
@@ -87,8 +87,8 @@ def linear_macs(*modules: nn.Module) -> int:
 
 def trained_states(n_starts: int, seed: int) -> np.ndarray:
     """Observations visited by the hand-written goal-seeking controller from ring starts."""
-    from reliability_wrapper.envs import ring_starts
-    from reliability_wrapper.evaluation import goal_seeking_policy, rollout
+    from reliability_wrapper.pointmass import ring_starts
+    from reliability_wrapper.pointmass import goal_seeking_policy, rollout
 
     seen: list[np.ndarray] = []
     ctrl = goal_seeking_policy()
@@ -98,7 +98,7 @@ def trained_states(n_starts: int, seed: int) -> np.ndarray:
 
 def far_states(n: int, generator: torch.Generator) -> torch.Tensor:
     """Physically consistent states outside the arena (|x| or |y| > 400, within the 700 grid)."""
-    from reliability_wrapper.envs import ConsistentStateSampler, consistent_frames
+    from reliability_wrapper.pointmass import ConsistentStateSampler, consistent_frames
 
     pos, vel = ConsistentStateSampler(half_width=700.0).sample_states(4 * n, generator)
     keep = (pos.abs() > 400.0).any(1)
@@ -107,7 +107,7 @@ def far_states(n: int, generator: torch.Generator) -> torch.Tensor:
 
 def behaviour_cloned(net_arch: tuple[int, ...], states: np.ndarray, steps: int, seed: int) -> nn.Sequential:
     """A Q-network fitted (cross-entropy on its 9 outputs) to the controller's actions: a stand-in for DQN."""
-    from reliability_wrapper.evaluation import goal_seeking_policy
+    from reliability_wrapper.pointmass import goal_seeking_policy
 
     torch.manual_seed(seed)
     net = q_network(net_arch)
@@ -126,7 +126,7 @@ def behaviour_cloned(net_arch: tuple[int, ...], states: np.ndarray, steps: int, 
 
 def make_monitor(policy: nn.Module, rnd: bool, sizes: dict[str, Any] | None = None, seed: int = 0) -> ReliabilityMonitor:
     """Reliability (and RND) on the policy's input and on its last hidden features."""
-    from reliability_wrapper.envs import ConsistentStateSampler
+    from reliability_wrapper.pointmass import ConsistentStateSampler
 
     taps = {"input": input_of(policy), "features": input_of(policy[-1])}
     return ReliabilityMonitor(policy, ConsistentStateSampler(), taps, rnd=rnd, estimator_kwargs=sizes, rnd_kwargs=sizes, seed=seed)
@@ -263,7 +263,7 @@ def sb3_rows(cfg: Config, sizes: dict[str, Any], warm: torch.Tensor) -> list[dic
     """SB3 ``DQN.predict`` at batch 1, alone and through ``ReliableModel.predict``."""
     from stable_baselines3 import DQN
 
-    from reliability_wrapper.envs import ConsistentStateSampler, PointMassGoalEnv
+    from reliability_wrapper.pointmass import ConsistentStateSampler, PointMassGoalEnv
     from reliability_wrapper.integrations.sb3 import ReliableModel, make_monitor as sb3_monitor
 
     def dqn() -> Any:  # one model per variant (same seed, same weights): hooks never slow the plain one
@@ -331,7 +331,7 @@ def auroc_by_size(cfg: Config, policy: nn.Sequential, train: torch.Tensor) -> li
 
 
 def targets(rows: list[dict[str, Any]], sb3: list[dict[str, Any]], floor: float) -> dict[str, Any]:
-    """The issue's targets, each with the measured value and whether it is met."""
+    """The run-time targets, each with the measured value and whether it is met."""
     at = {(r["variant"], r["batch"]): r for r in rows}
     big, one = max(r["batch"] for r in rows), min(r["batch"] for r in rows)
     fused_sb3 = next(r["ratio"] for r in sb3 if r["variant"] == "sb3 + reliability fused")

@@ -19,7 +19,6 @@ import argparse
 import dataclasses
 import json
 import resource
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -30,13 +29,13 @@ import numpy as np
 import torch
 
 from reliability_wrapper import BoxSampler, ReliabilityMonitor, ReliabilitySwitch, by_reliability, by_rnd
-from reliability_wrapper.envs import OBS_DIM, ConsistentStateSampler, grid_starts, ring_starts
-from reliability_wrapper.evaluation import RolloutResult, rollout, score_map
+from reliability_wrapper.pointmass import OBS_DIM, ConsistentStateSampler, grid_starts, ring_starts
+from reliability_wrapper.pointmass import RolloutResult, rollout, score_map
 from reliability_wrapper.integrations.mlflow import DEFAULT_TRACKING_URI, RunLogger
-from reliability_wrapper.metrics import auroc, goal_ratio_by_bin, inside_arena, on_ring, outside_arena, spearman
+from reliability_wrapper.metrics import auroc, goal_ratio_by_bin, spearman
+from reliability_wrapper.pointmass import inside_arena, on_ring, outside_arena
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from pointmass_agents import TRAINERS, AgentConfig, add_dataclass_flags, field_docs, q_values, scored_policy  # noqa: E402
+from common import TRAINERS, AgentConfig, add_dataclass_flags, field_docs, q_values, scored_policy
 
 TAPS = ("input", "features", "both")
 RULES = ("reliability", "rnd", "max_q", "random")
@@ -71,7 +70,7 @@ class Config(AgentConfig):
 
 
 def make_sampler(name: str) -> Callable[[int, torch.Generator], torch.Tensor]:
-    """``consistent``: physically consistent states (NOTES.md); ``box``: uniform over [-1, 1]^20."""
+    """``consistent``: physically consistent states (docs/method.md); ``box``: uniform over [-1, 1]^20."""
     if name == "consistent":
         return ConsistentStateSampler()
     if name == "box":
@@ -163,7 +162,7 @@ def _phase(res: SeedResult, seed: int, name: str, t0: float) -> None:
 
 
 def figures_for(res: SeedResult, run: str, grid: RolloutResult, untrained: RolloutResult | None, out: Path) -> None:
-    from reliability_wrapper import plots
+    from reliability_wrapper.pointmass import plots
 
     out.mkdir(parents=True, exist_ok=True)
     figs = [plots.plot_trajectories(grid, out / "trajectories.png", title=f"{run}: trajectories")]
@@ -225,7 +224,7 @@ def run_seed(cfg: Config, seed: int, out: Path) -> SeedResult:
         m.update({f"switch/{rule}/share_model{i + 1}": float(np.mean(idx == i)) for i in range(len(monitors))})
         res.runs[f"switch_{rule}"], res.grids[f"switch_{rule}"] = m, gs
         if cfg.figures:
-            from reliability_wrapper import plots
+            from reliability_wrapper.pointmass import plots
 
             d = out / f"seed{seed}" / f"switch_{rule}"
             d.mkdir(parents=True, exist_ok=True)

@@ -4,7 +4,7 @@
     python benchmarks/reliability_quality.py --quick  # tiny budgets, 2 seeds, 2 settings (under 1 minute)
 
 Harness. Each DQN (per seed: the full ring and one quadrant model, Eq. 19) is trained
-once with ``pointmass_agents.train_sb3`` and cached (``--cache``) with its replay
+once with ``common.train_sb3`` and cached (``--cache``) with its replay
 observations. Every estimator setting is then trained offline on those stored
 observations through the frozen Q-network (a :class:`ReliabilityMonitor` per setting,
 reliability and RND side by side on the same batches) and scored on start states:
@@ -26,7 +26,6 @@ import argparse
 import dataclasses
 import hashlib
 import json
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,12 +35,12 @@ import numpy as np
 import torch
 
 from reliability_wrapper import BoxSampler, GaussianSampler, MixtureSampler, ReliabilityMonitor
-from reliability_wrapper.envs import OBS_DIM, ConsistentStateSampler, grid_starts, observation_from_state
+from reliability_wrapper.pointmass import OBS_DIM, ConsistentStateSampler, grid_starts, observation_from_state
 from reliability_wrapper.integrations.mlflow import DEFAULT_TRACKING_URI, RunLogger
-from reliability_wrapper.metrics import auroc, inside_arena, on_ring, outside_arena
+from reliability_wrapper.metrics import auroc
+from reliability_wrapper.pointmass import inside_arena, on_ring, outside_arena
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from pointmass_agents import AgentConfig, add_dataclass_flags, train_sb3  # noqa: E402
+from common import AgentConfig, add_dataclass_flags, train_sb3
 
 TAPS = ("input", "features", "both")
 KINDS = ("reliability", "rnd")
@@ -155,7 +154,7 @@ def _agent_key(cfg: Config, seed: int, quadrant: int | None) -> str:
 
 
 def load_or_train(cfg: Config, seed: int, quadrant: int | None) -> Agent:
-    """The SB3 DQN of ``pointmass_agents.train_sb3`` (estimators off) and its replay observations."""
+    """The SB3 DQN of ``common.train_sb3`` (estimators off) and its replay observations."""
     from stable_baselines3 import DQN
 
     root = Path(cfg.cache)
@@ -179,8 +178,8 @@ def load_or_train(cfg: Config, seed: int, quadrant: int | None) -> Agent:
 
 def ring_success(agent: Agent, quadrant: int | None, n: int = 64) -> float:
     """Greedy goal ratio from ``n`` ring starts (of the model's own quadrant), to show the DQN learned."""
-    from reliability_wrapper.envs import ring_starts
-    from reliability_wrapper.evaluation import rollout
+    from reliability_wrapper.pointmass import ring_starts
+    from reliability_wrapper.pointmass import rollout
 
     q_net = agent.model.policy.q_net
 

@@ -46,7 +46,7 @@ class Config:
 def build(cfg: Config) -> Any:
     from stable_baselines3 import DQN
 
-    from reliability_wrapper.envs import make_sb3_vec_env
+    from reliability_wrapper.pointmass import make_sb3_vec_env
 
     env = make_sb3_vec_env(cfg.num_envs, seed=cfg.seed)
     return DQN(
@@ -56,7 +56,7 @@ def build(cfg: Config) -> Any:
 
 
 def timed_learn(cfg: Config, with_callback: bool) -> tuple[float, float, dict[str, torch.Tensor], int]:
-    from reliability_wrapper.envs import ConsistentStateSampler
+    from reliability_wrapper.pointmass import ConsistentStateSampler
     from reliability_wrapper.integrations.sb3 import ReliableModel
 
     model = build(cfg)

@@ -75,7 +75,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         states = in_rings(2000, low, high, gen)
         scores = monitor.score(states)  # one policy pass: the output plus every tap's score
         result[f"reliability_{name}"] = float(scores.reliability["both"].mean())
-        result[f"rnd_{name}"] = float(scores.uncertainty["both"].mean())
+        result[f"rnd_{name}"] = float(scores.rnd["both"].mean())
         result[f"accuracy_{name}"] = float((scores.output.argmax(1) == expert(states)).float().mean())
 
     # Your own forward pass (e.g. inside a larger program), scored from what the taps captured.

@@ -23,11 +23,11 @@ import numpy as np
 import torch
 from stable_baselines3 import DQN
 
-from reliability_wrapper.envs import ConsistentStateSampler, make_sb3_vec_env
-from reliability_wrapper.evaluation import evaluate_grid, score_map
 from reliability_wrapper.integrations.sb3 import ReliableModel
-from reliability_wrapper.metrics import auroc, on_ring, outside_arena
-from reliability_wrapper.plots import plot_score_maps
+from reliability_wrapper.keys import flatten
+from reliability_wrapper.metrics import auroc
+from reliability_wrapper.pointmass import ConsistentStateSampler, evaluate_grid, make_sb3_vec_env, on_ring, outside_arena, score_map
+from reliability_wrapper.pointmass.plots import plot_score_maps
 
 
 def parse(argv: list[str] | None) -> argparse.Namespace:
@@ -58,8 +58,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     def policy(obs: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         action, _, info = reliable.predict(obs, deterministic=True)
-        scores = {f"reliability/{k}": v for k, v in info["reliability"].items()}
-        scores.update({f"rnd/{k}": v for k, v in info["uncertainty"].items()})
+        scores = flatten(info)
         return action, scores
 
     grid = evaluate_grid(policy)

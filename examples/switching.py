@@ -24,8 +24,8 @@ import torch
 from torch import nn
 
 from reliability_wrapper import ReliabilityMonitor, ReliabilitySwitch, input_of
-from reliability_wrapper.envs import N_ACTIONS, OBS_DIM, ConsistentStateSampler, consistent_frames
-from reliability_wrapper.evaluation import evaluate_ring, goal_seeking_policy
+from reliability_wrapper.pointmass import N_ACTIONS, OBS_DIM, ConsistentStateSampler, consistent_frames
+from reliability_wrapper.pointmass import evaluate_ring, goal_seeking_policy
 
 EXPERT = goal_seeking_policy()
 

@@ -1,7 +1,7 @@
 """DQN in TorchRL (Collector, DQNLoss, replay buffer) on the point-mass task, with reliability.
 
 The reliability module sits inside the collector's policy, so every collected transition
-carries ``"reliability"`` (and ``"reliability_<tap>"``, ``"rnd_<tap>"``) into the replay
+carries ``("reliability", <tap>)`` and ``("rnd", <tap>)`` into the replay
 buffer; a loss module trains the estimators from replay samples next to ``DQNLoss``,
 never touching the Q-network. At the end the greedy policy runs from the 441 grid starts
 of Eq. 13 and the script prints the reliability on the start ring vs outside the arena
@@ -31,11 +31,20 @@ from torchrl.modules import MLP, EGreedyModule, QValueActor
 from torchrl.objectives import DQNLoss, SoftUpdate
 
 from reliability_wrapper import save_checkpoint
-from reliability_wrapper.envs import N_ACTIONS, OBS_DIM, ConsistentStateSampler, PointMassVecEnv
-from reliability_wrapper.evaluation import evaluate_grid, score_map
-from reliability_wrapper.integrations.torchrl import ReliabilityLoss, ReliabilityModule, make_monitor
-from reliability_wrapper.metrics import auroc, on_ring, outside_arena
-from reliability_wrapper.plots import plot_score_maps
+from reliability_wrapper.integrations.torchrl import ReliabilityLoss, ReliabilityModule
+from reliability_wrapper.keys import flatten
+from reliability_wrapper.metrics import auroc
+from reliability_wrapper.pointmass import (
+    N_ACTIONS,
+    OBS_DIM,
+    ConsistentStateSampler,
+    PointMassVecEnv,
+    evaluate_grid,
+    on_ring,
+    outside_arena,
+    score_map,
+)
+from reliability_wrapper.pointmass.plots import plot_score_maps
 
 
 def parse(argv: list[str] | None) -> argparse.Namespace:
@@ -60,8 +69,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     actor = QValueActor(MLP(in_features=OBS_DIM, out_features=N_ACTIONS, num_cells=[64, 64]), in_keys=["observation"],
                         spec=env.action_spec)
     # Reliability: a monitor on the actor, a module that writes the keys, a loss that trains it.
-    scored = ReliabilityModule(actor, make_monitor(actor, ConsistentStateSampler(), seed=args.seed))
-    rel_loss = ReliabilityLoss(scored.monitor)
+    scored = ReliabilityModule(actor, ConsistentStateSampler(), seed=args.seed)
+    rel_loss = ReliabilityLoss(scored)
 
     greedy = EGreedyModule(env.action_spec, eps_init=1.0, eps_end=0.05, annealing_num_steps=int(0.3 * args.frames))
     collector = Collector(env, TensorDictSequential(scored, greedy), frames_per_batch=args.frames_per_batch,
@@ -75,7 +84,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     rel_updates, collected_rel = 0, float("nan")
     for data in collector:
-        collected_rel = float(data["reliability"].mean())
+        collected_rel = float(data["reliability", "both"].mean())
         buffer.extend(data.reshape(-1))
         greedy.step(data.numel())
         if len(buffer) < 1000:
@@ -91,13 +100,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         rel_loss.update(sample)
         rel_updates += 1
     collector.shutdown()
-    replay_rel = float(buffer.sample(args.batch_size)["reliability"].mean())
+    replay_rel = float(buffer.sample(args.batch_size)["reliability", "both"].mean())
 
     @torch.no_grad()
     def policy(obs: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         td = scored(TensorDict({"observation": torch.as_tensor(obs)}, batch_size=[len(obs)]))
-        scores = {f"reliability/{k[12:]}": td[k].numpy() for k in td.keys() if k.startswith("reliability_")}
-        scores.update({f"rnd/{k[4:]}": td[k].numpy() for k in td.keys() if k.startswith("rnd_")})
+        scores = flatten(td.select("reliability", "rnd").numpy())
         return td["action"].argmax(-1).numpy(), scores
 
     grid = evaluate_grid(policy)

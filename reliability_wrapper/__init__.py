@@ -3,7 +3,7 @@
 Reliability (Yoshioka & Hashimoto, Algorithms 2024) is **higher = more trustworthy**,
 in ``[0, 1]``, exactly 0 before training. The RND baseline reports an uncertainty,
 **higher = less known**, unbounded. This top-level package imports torch only;
-``reliability_wrapper.envs``, ``.evaluation``, ``.plots`` and ``.integrations.*``
+``reliability_wrapper.pointmass``, ``.evaluation``, ``.plots`` and ``.integrations.*``
 bring their own dependencies.
 """
 

@@ -23,7 +23,7 @@ class _AbsOneSidedGrad(torch.autograd.Function):
 
     At construction the evaluator equals the reference, so every difference is
     exactly 0 and torch's ``abs`` gives a zero gradient: a literal implementation
-    never leaves its starting point (NOTES.md). Choosing the sub-gradient +1 at 0
+    never leaves its starting point (``docs/method.md``). Choosing the sub-gradient +1 at 0
     (any value in [-1, 1] is a valid sub-gradient) breaks that symmetry while the
     forward value, and so the exact zero before training, is untouched.
     """

@@ -57,11 +57,11 @@ import torch
 from torch import nn
 
 from ._validation import as_batch
+from .keys import BOTH
 from .estimator import ReliabilityEstimator, softsign_distance
 from .networks import ACTIVATIONS
 from .rnd import RNDEstimator
 
-BOTH = "both"
 _ACTS = tuple(ACTIVATIONS.values())
 
 

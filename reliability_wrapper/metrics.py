@@ -1,4 +1,4 @@
-"""Numbers where the paper has pictures: AUROC, rank correlation, goal ratio per bin.
+"""Numbers where the paper has pictures: AUROC, rank correlation, goal ratio per bin (numpy only).
 
 Scores keep their own direction: reliability is higher = more trustworthy, RND
 uncertainty higher = less known; :func:`auroc` asks "does the positive set score
@@ -8,13 +8,9 @@ with reliability.
 
 from __future__ import annotations
 
-import warnings
 from typing import Any, NamedTuple
 
 import numpy as np
-from scipy import stats
-
-from .envs.pointmass import ARENA_HALF, RING_INNER, RING_OUTER
 
 
 class GoalRatio(NamedTuple):
@@ -37,6 +33,23 @@ def _finite_1d(x: Any, what: str) -> np.ndarray:
     return a
 
 
+def rankdata(x: Any) -> np.ndarray:
+    """Ranks from 1, ties given the mean of the ranks they span (scipy's ``"average"``).
+
+    :param x: values, ``(n,)``.
+    :return: float ranks, ``(n,)``.
+    """
+    a = np.asarray(x, dtype=np.float64).reshape(-1)
+    order = np.argsort(a, kind="mergesort")
+    sorted_a = a[order]
+    starts = np.flatnonzero(np.r_[True, sorted_a[1:] != sorted_a[:-1]])
+    ends = np.r_[starts[1:], a.size]
+    mean_rank = (starts + ends + 1) / 2.0
+    ranks = np.empty(a.size)
+    ranks[order] = np.repeat(mean_rank, ends - starts)
+    return ranks
+
+
 def auroc(positive_scores: Any, negative_scores: Any) -> float:
     """Probability that a positive scores higher than a negative; ties count half.
 
@@ -50,7 +63,8 @@ def auroc(positive_scores: Any, negative_scores: Any) -> float:
     neg = _finite_1d(negative_scores, "negative_scores")
     if pos.size == 0 or neg.size == 0:
         raise ValueError(f"auroc needs both sets non-empty, got {pos.size} positives and {neg.size} negatives")
-    u = stats.mannwhitneyu(pos, neg, alternative="two-sided", method="asymptotic").statistic
+    ranks = rankdata(np.concatenate([pos, neg]))
+    u = ranks[: pos.size].sum() - pos.size * (pos.size + 1) / 2.0
     return float(u) / (pos.size * neg.size)
 
 
@@ -66,9 +80,7 @@ def spearman(x: Any, y: Any) -> float:
         raise ValueError(f"x and y must have the same length, got {a.size} and {b.size}")
     if a.size < 2 or np.all(a == a[0]) or np.all(b == b[0]):
         return float("nan")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", stats.ConstantInputWarning)
-        return float(stats.spearmanr(a, b).statistic)
+    return float(np.corrcoef(rankdata(a), rankdata(b))[0, 1])
 
 
 def goal_ratio_by_bin(start_scores: Any, reached: Any, bins: Any = None) -> GoalRatio:
@@ -89,46 +101,10 @@ def goal_ratio_by_bin(start_scores: Any, reached: Any, bins: Any = None) -> Goal
     edges = np.linspace(0.0, 1.0, 11) if bins is None else np.asarray(bins, dtype=np.float64)
     if edges.ndim != 1 or edges.size < 2 or np.any(np.diff(edges) <= 0):
         raise ValueError(f"bins must be increasing edges, got {edges}")
-    counts = stats.binned_statistic(s, r.astype(np.float64), statistic="count", bins=edges).statistic
-    sums = stats.binned_statistic(s, r.astype(np.float64), statistic="sum", bins=edges).statistic
+    keep = (s >= edges[0]) & (s <= edges[-1])
+    idx = np.clip(np.searchsorted(edges, s[keep], side="right") - 1, 0, edges.size - 2)
+    counts = np.bincount(idx, minlength=edges.size - 1).astype(np.float64)
+    sums = np.bincount(idx, weights=r[keep].astype(np.float64), minlength=edges.size - 1)
     with np.errstate(invalid="ignore", divide="ignore"):
         ratios = np.where(counts > 0, sums / np.maximum(counts, 1), np.nan)
     return GoalRatio(edges, ratios, counts.astype(np.int64))
-
-
-def _points(starts: Any) -> np.ndarray:
-    p = np.asarray(starts, dtype=np.float64)
-    if p.ndim != 2 or p.shape[1] != 2:
-        raise ValueError(f"starts must have shape (B, 2), got {p.shape}")
-    return p
-
-
-def inside_arena(starts: Any) -> np.ndarray:
-    """``|x| <= 400`` and ``|y| <= 400`` (Eq. 5).
-
-    :param starts: positions, ``(B, 2)``.
-    :return: boolean mask, ``(B,)``.
-    """
-    p = _points(starts)
-    return (np.abs(p[:, 0]) <= ARENA_HALF) & (np.abs(p[:, 1]) <= ARENA_HALF)
-
-
-def outside_arena(starts: Any) -> np.ndarray:
-    """Complement of :func:`inside_arena`.
-
-    :param starts: positions, ``(B, 2)``.
-    :return: boolean mask, ``(B,)``.
-    """
-    return ~inside_arena(starts)
-
-
-def on_ring(starts: Any, inner: float = RING_INNER, outer: float = RING_OUTER) -> np.ndarray:
-    """``inner <= d <= outer``, the training starts of Eq. 4.
-
-    :param starts: positions, ``(B, 2)``.
-    :param inner: inner radius.
-    :param outer: outer radius.
-    :return: boolean mask, ``(B,)``.
-    """
-    d = np.hypot(*_points(starts).T)
-    return (d >= inner) & (d <= outer)

@@ -16,12 +16,13 @@ from torch import nn
 
 from ._validation import ReliabilityInputError
 from .estimator import ReliabilityEstimator
+from .keys import BOTH, LOSS, RELIABILITY, RND, flat_key, term_key
 from .fused import FusedScorer, all_finite, fused_update
 from .rnd import RNDEstimator
-from .samplers import Sampler, as_sampler, draw
+from .samplers import as_sampler, draw
+from .types import SamplerLike
 from .taps import TapSet, TapSpec, input_of
 
-BOTH = "both"
 
 
 @dataclass
@@ -31,17 +32,17 @@ class MonitorOutput:
     :ivar output: the policy's own output for the batch, unchanged.
     :ivar reliability: tap name -> ``(batch,)`` reliability (higher = more trustworthy),
         plus ``"both"`` (the mean over taps) when there are several taps.
-    :ivar uncertainty: the same for RND uncertainty (higher = less known); empty without RND.
+    :ivar rnd: the same for RND's uncertainty (higher = less known); empty without RND.
     """
 
     output: Any
     reliability: dict[str, torch.Tensor]
-    uncertainty: dict[str, torch.Tensor] = field(default_factory=dict)
+    rnd: dict[str, torch.Tensor] = field(default_factory=dict)
 
     def flat(self) -> dict[str, torch.Tensor]:
-        """``{"reliability/<tap>": ..., "rnd/<tap>": ...}``, the names used in logs."""
-        out = {f"reliability/{k}": v for k, v in self.reliability.items()}
-        out.update({f"rnd/{k}": v for k, v in self.uncertainty.items()})
+        """``{"reliability/<tap>": ..., "rnd/<tap>": ...}``, the keys of :mod:`reliability_wrapper.keys`."""
+        out = {flat_key(RELIABILITY, k): v for k, v in self.reliability.items()}
+        out.update({flat_key(RND, k): v for k, v in self.rnd.items()})
         return out
 
 
@@ -80,7 +81,7 @@ class ReliabilityMonitor(nn.Module):
     def __init__(
         self,
         policy: nn.Module,
-        sampler: Sampler | Callable[[int, torch.Generator], torch.Tensor] | Any,
+        sampler: SamplerLike | Any,
         taps: Mapping[str, nn.Module | TapSpec] | None = None,
         *,
         forward: Callable[[torch.Tensor], Any] | None = None,
@@ -190,7 +191,7 @@ class ReliabilityMonitor(nn.Module):
         Trained features come from ``obs``, irrelevant ones from as many sampler draws
         (or ``irrelevant``) passed through the same policy, in one forward pass.
 
-        :return: ``{"reliability/<tap>/<term>": float, "rnd/<tap>/loss": float}``.
+        :return: ``{"<term>/reliability/<tap>": float, "loss/rnd/<tap>": float}`` (:mod:`reliability_wrapper.keys`).
         """
         obs = torch.as_tensor(obs) if not isinstance(obs, torch.Tensor) else obs
         if obs.dim() == 0 or obs.shape[0] == 0:
@@ -204,9 +205,9 @@ class ReliabilityMonitor(nn.Module):
         for name, est in self.reliability.items():
             f = feats[name]
             for term, value in (fused_update(est, f[:n], f[n:]) if self.fused else est.update(f[:n], f[n:])).items():
-                logs[f"reliability/{name}/{term}"] = value
+                logs[term_key(term, RELIABILITY, name)] = value
         for name, est in self.rnd.items():
-            logs[f"rnd/{name}/loss"] = est.update(feats[name][:n])["loss"]
+            logs[term_key(LOSS, RND, name)] = est.update(feats[name][:n])["loss"]
         return logs
 
     def config_dict(self) -> dict[str, Any]:

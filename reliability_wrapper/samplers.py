@@ -2,25 +2,20 @@
 
 A sampler is any callable ``sampler(n, generator) -> Tensor`` of shape
 ``(n, *obs_shape)`` that draws only from the given ``torch.Generator``. The choice
-decides the estimator's quality (NOTES.md): prefer states the system could
+decides the estimator's quality (``docs/method.md``): prefer states the system could
 physically be in over uniform noise in the observation box; the point-mass task
-ships one in ``reliability_wrapper.envs``.
+ships one in ``reliability_wrapper.pointmass``.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
-from typing import Any, Protocol, runtime_checkable
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import torch
 
-
-@runtime_checkable
-class Sampler(Protocol):
-    """``sampler(n, generator)`` returns ``n`` irrelevant observations."""
-
-    def __call__(self, n: int, generator: torch.Generator) -> torch.Tensor: ...
+from .types import Sampler, SamplerLike
 
 
 def _as_float_tensor(x: Any, what: str) -> torch.Tensor:
@@ -129,7 +124,7 @@ class MixtureSampler:
         return out
 
 
-def as_sampler(sampler: Sampler | Callable[[int, torch.Generator], torch.Tensor] | Any) -> Sampler:
+def as_sampler(sampler: SamplerLike | Any) -> Sampler:
     """Accept a sampler, any ``(n, generator) -> Tensor`` callable, or a Box-like space."""
     if hasattr(sampler, "low") and hasattr(sampler, "high") and not callable(sampler):
         return BoxSampler.from_space(sampler)

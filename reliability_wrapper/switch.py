@@ -15,7 +15,8 @@ from typing import Any
 
 import torch
 
-from .monitor import BOTH, MonitorOutput, ReliabilityMonitor
+from .keys import BOTH, RELIABILITY, RND
+from .monitor import MonitorOutput, ReliabilityMonitor
 
 #: ``criterion(outputs) -> (batch, N)``: a higher value means "act with this policy".
 Criterion = Callable[[Sequence[MonitorOutput]], torch.Tensor]
@@ -30,7 +31,7 @@ def by_reliability(key: str = BOTH) -> Criterion:
     """Choose the policy whose reliability at tap ``key`` is highest (the paper's rule)."""
 
     def criterion(outputs: Sequence[MonitorOutput]) -> torch.Tensor:
-        return torch.stack([_pick(o.reliability, key, "reliability") for o in outputs], dim=1)
+        return torch.stack([_pick(o.reliability, key, RELIABILITY) for o in outputs], dim=1)
 
     return criterion
 
@@ -39,14 +40,18 @@ def by_rnd(key: str = BOTH) -> Criterion:
     """Choose the policy whose RND uncertainty at tap ``key`` is lowest (a baseline)."""
 
     def criterion(outputs: Sequence[MonitorOutput]) -> torch.Tensor:
-        return -torch.stack([_pick(o.uncertainty, key, "uncertainty") for o in outputs], dim=1)
+        return -torch.stack([_pick(o.rnd, key, RND) for o in outputs], dim=1)
 
     return criterion
 
 
-def by_max_q(outputs: Sequence[MonitorOutput]) -> torch.Tensor:
+def by_max_q() -> Criterion:
     """Choose the policy whose greedy Q-value is highest (a baseline for Q-networks)."""
-    return torch.stack([o.output.max(dim=-1).values for o in outputs], dim=1)
+
+    def criterion(outputs: Sequence[MonitorOutput]) -> torch.Tensor:
+        return torch.stack([o.output.max(dim=-1).values for o in outputs], dim=1)
+
+    return criterion
 
 
 def _pick(scores: dict[str, torch.Tensor], key: str, kind: str) -> torch.Tensor:

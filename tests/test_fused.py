@@ -38,11 +38,11 @@ def both_paths(m: ReliabilityMonitor, obs: torch.Tensor):
 
 def assert_agree(ref, fused) -> None:
     assert list(fused.reliability) == list(ref.reliability)
-    assert list(fused.uncertainty) == list(ref.uncertainty)
+    assert list(fused.rnd) == list(ref.rnd)
     for k, v in ref.reliability.items():
         torch.testing.assert_close(fused.reliability[k], v, rtol=1e-5, atol=1e-6)
-    for k, v in ref.uncertainty.items():
-        torch.testing.assert_close(fused.uncertainty[k], v, rtol=1e-4, atol=1e-7)
+    for k, v in ref.rnd.items():
+        torch.testing.assert_close(fused.rnd[k], v, rtol=1e-4, atol=1e-7)
     torch.testing.assert_close(fused.output, ref.output, rtol=0, atol=0)
 
 
@@ -137,7 +137,7 @@ def test_fused_range_and_bad_input() -> None:
         out = m.score((torch.rand(50, 20) * 2 - 1) * scale)
         for v in out.reliability.values():
             assert bool(((v >= 0) & (v <= 1)).all())
-        for v in out.uncertainty.values():
+        for v in out.rnd.values():
             assert bool(torch.isfinite(v).all()) and bool((v >= 0).all())
     feats = m.features(torch.randn(3, 20))
     feats["features"][1, 2] = float("nan")

@@ -10,8 +10,9 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from reliability_wrapper.envs import grid_starts
-from reliability_wrapper.metrics import auroc, goal_ratio_by_bin, inside_arena, on_ring, outside_arena, spearman
+from reliability_wrapper.pointmass import grid_starts
+from reliability_wrapper.metrics import auroc, goal_ratio_by_bin, spearman
+from reliability_wrapper.pointmass import inside_arena, on_ring, outside_arena
 
 torch.set_num_threads(1)
 

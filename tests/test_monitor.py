@@ -28,7 +28,7 @@ def test_score_returns_policy_output_and_every_tap_from_one_pass():
     assert mon.taps["features"].calls == calls + 1
     assert torch.equal(out.output, policy(x))
     assert set(out.reliability) == {"input", "features", "both"}
-    assert set(out.uncertainty) == {"input", "features", "both"}
+    assert set(out.rnd) == {"input", "features", "both"}
     assert mon.feature_sizes == {"input": 4, "features": 32}
     torch.testing.assert_close(out.reliability["both"], (out.reliability["input"] + out.reliability["features"]) / 2)
     assert all(torch.count_nonzero(v) == 0 for v in out.reliability.values())  # untrained
@@ -42,7 +42,7 @@ def test_update_trains_every_estimator_and_raises_reliability_on_trained_states(
     cluster = 0.2 * torch.randn(1024, 4, generator=g) + 1.0
     for _ in range(600):  # the default (8, 8) estimators want ~600 updates (docs/reliability_quality.md)
         logs = mon.update(cluster[torch.randint(0, 1024, (128,), generator=g)])
-    assert {"reliability/input/loss", "reliability/features/forget", "rnd/features/loss"} <= set(logs)
+    assert {"loss/reliability/input", "forget/reliability/features", "loss/rnd/features"} <= set(logs)
     rel_in = mon.score(cluster[:256]).reliability
     rel_far = mon.score(0.2 * torch.randn(256, 4, generator=g) - 3.0).reliability
     for tap in ("input", "features", "both"):
@@ -78,7 +78,7 @@ def test_default_tap_is_the_policy_input_and_rnd_can_be_off():
     policy = _policy()
     mon = ReliabilityMonitor(policy, SAMPLER, rnd=False)
     out = mon.score(torch.randn(3, 4))
-    assert set(out.reliability) == {"input"} and out.uncertainty == {}
+    assert set(out.reliability) == {"input"} and out.rnd == {}
 
 
 def test_estimator_kwargs_reach_every_estimator():

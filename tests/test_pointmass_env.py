@@ -12,9 +12,9 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import reliability_wrapper.envs as envs
-from reliability_wrapper.envs import PointMassGoalEnv, grid_starts, ring_starts
-from reliability_wrapper.envs.pointmass import FORCES, approach_bonus, reward_terms
+import reliability_wrapper.pointmass as envs
+from reliability_wrapper.pointmass import PointMassGoalEnv, grid_starts, ring_starts
+from reliability_wrapper.pointmass.env import FORCES, approach_bonus, reward_terms
 
 torch.set_num_threads(1)
 R_DEV_300 = -300.0 / (400.0 * math.sqrt(2.0)) - 0.1  # r_dev at d_t = 300: -0.6303300858899106

@@ -2,14 +2,12 @@
 
 import json
 import socket
-import sys
 from pathlib import Path
 
 import mlflow
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import pointmass_full  # noqa: E402
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from reliability_wrapper.envs import ConsistentStateSampler, PointMassGoalEnv, consistent_frames, decode_observation
+from reliability_wrapper.pointmass import ConsistentStateSampler, PointMassGoalEnv, consistent_frames, decode_observation
 from reliability_wrapper.samplers import Sampler, draw
 
 torch.set_num_threads(1)

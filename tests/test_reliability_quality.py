@@ -1,7 +1,6 @@
 """The reliability-quality benchmark: --quick into tmp_path, its tables, MLflow runs and helpers."""
 
 import json
-import sys
 from pathlib import Path
 
 import mlflow
@@ -10,7 +9,6 @@ import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import reliability_quality as rq  # noqa: E402
 

@@ -98,7 +98,7 @@ def test_callback_trains_without_changing_the_agent(name: str, tmp_path) -> None
     # Logged through SB3's logger.
     with open(tmp_path / "progress.csv") as f:
         header = next(csv.reader(f))
-    for key in ("reliability/input/loss", "reliability/features/improve", "rnd/input/loss", "rnd/features/loss"):
+    for key in ("loss/reliability/input", "improve/reliability/features", "loss/rnd/input", "loss/rnd/features"):
         assert key in header, f"{key} not logged; got {header}"
 
 
@@ -140,7 +140,7 @@ def test_predict_bit_identical_and_save_load(name: str, tmp_path) -> None:
     loaded = ReliableModel.load(tmp_path / "agent", ALGOS[name], sampler_for(model), device="cpu")
     action2, _, info2 = loaded.predict(obs)
     assert np.array_equal(action, action2)
-    for kind in ("reliability", "uncertainty"):
+    for kind in ("reliability", "rnd"):
         assert info[kind].keys() == info2[kind].keys() == {"input", "features", "both"}
         for tap in info[kind]:
             assert info[kind][tap].shape == (len(obs),)

@@ -53,7 +53,7 @@ def test_each_region_is_handled_by_the_policy_trained_there(two):
 def test_rnd_and_max_q_criteria(two):
     obs = torch.tensor([[2.0, 2.0], [-2.0, -2.0]])
     assert ReliabilitySwitch(two, criterion=by_rnd("features"))(obs).index.tolist() == [0, 1]
-    out = ReliabilitySwitch(two, criterion=by_max_q)(obs)
+    out = ReliabilitySwitch(two, criterion=by_max_q())(obs)
     q = torch.stack([two[0].score(obs).output.max(-1).values, two[1].score(obs).output.max(-1).values], 1)
     assert torch.equal(out.index, q.argmax(1))
     with pytest.raises(KeyError, match="no reliability score named 'nope'"):

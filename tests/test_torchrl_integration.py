@@ -17,7 +17,7 @@ from torchrl.envs.utils import check_env_specs  # noqa: E402
 from torchrl.modules import MLP, EGreedyModule, QValueActor  # noqa: E402
 from torchrl.objectives import DQNLoss, SoftUpdate  # noqa: E402
 
-import reliability_wrapper.envs as pm  # noqa: E402
+import reliability_wrapper.pointmass as pm  # noqa: E402
 from reliability_wrapper import save_checkpoint, load_checkpoint  # noqa: E402
 from reliability_wrapper.integrations.torchrl import (  # noqa: E402
     ReliabilityLoss,
@@ -45,7 +45,7 @@ def make_actor(env: GymEnv, seed: int = 0) -> QValueActor:
 
 def scored(actor: QValueActor, seed: int = 0) -> ReliabilityModule:
     monitor = make_monitor(actor, pm.ConsistentStateSampler(), estimator_kwargs=SMALL, rnd_kwargs=SMALL, seed=seed)
-    return ReliabilityModule(actor, monitor)
+    return ReliabilityModule(actor, monitor=monitor)
 
 
 @pytest.mark.slow
@@ -70,14 +70,14 @@ def test_dqn_with_collector_trains_estimators_and_keys_reach_the_buffer() -> Non
     frames, updates, first_logs, logs = 0, 0, None, {}
     for data in collector:
         frames += data.numel()
-        for key in ("reliability", "reliability_input", "reliability_features", "reliability_both", "rnd_input"):
-            assert key in data.keys() and data[key].shape == data.batch_size, key
-        assert bool(((data["reliability"] >= 0) & (data["reliability"] <= 1)).all())
+        for key in (("reliability", "input"), ("reliability", "features"), ("reliability", "both"), ("rnd", "input")):
+            assert key in data.keys(True) and data[key].shape == data.batch_size, key
+        assert bool(((data["reliability", "both"] >= 0) & (data["reliability", "both"] <= 1)).all())
         buffer.extend(data)
         greedy.step(data.numel())
         for _ in range(3):
             sample = buffer.sample()
-            assert "reliability" in sample.keys() and sample["reliability"].shape == (128,)
+            assert sample["reliability", "both"].shape == (128,)
             losses = dqn_loss(sample)
             optim.zero_grad()
             losses["loss"].backward()
@@ -91,9 +91,9 @@ def test_dqn_with_collector_trains_estimators_and_keys_reach_the_buffer() -> Non
     for est in [*monitor.reliability.values(), *monitor.rnd.values()]:
         assert int(est.updates_) == updates
     # Trained states became more reliable than at the first step, RND error fell.
-    assert logs["reliability_trained_input"] > first_logs["reliability_trained_input"]
-    assert logs["reliability_trained_features"] > first_logs["reliability_trained_features"]
-    assert logs["loss_rnd_input"] < first_logs["loss_rnd_input"]
+    assert logs["reliability/input"] > first_logs["reliability/input"]
+    assert logs["reliability/features"] > first_logs["reliability/features"]
+    assert logs["loss/rnd/input"] < first_logs["loss/rnd/input"]
     # Hooks fired on DQNLoss's value and target passes, but captured only in our passes.
     for tap in monitor.taps.taps.values():
         assert tap.calls >= tap.captures + 2 * updates
@@ -101,7 +101,7 @@ def test_dqn_with_collector_trains_estimators_and_keys_reach_the_buffer() -> Non
     obs = data["observation"]
     direct = monitor.score(obs).reliability["both"]
     fresh = module(TensorDict({"observation": obs}, batch_size=obs.shape[:1]))
-    torch.testing.assert_close(fresh["reliability"], direct)
+    torch.testing.assert_close(fresh["reliability", "both"], direct)
 
 
 def test_module_is_transparent_and_handles_batch_shapes() -> None:
@@ -112,15 +112,15 @@ def test_module_is_transparent_and_handles_batch_shapes() -> None:
     plain = actor(TensorDict({"observation": obs.clone()}, batch_size=[12]))
     td = module(TensorDict({"observation": obs.clone()}, batch_size=[12]))
     assert torch.equal(td["action"], plain["action"]) and torch.equal(td["action_value"], plain["action_value"])
-    assert torch.equal(td["reliability"], torch.zeros(12)), "untrained reliability is exactly 0"
+    assert torch.equal(td["reliability", "both"], torch.zeros(12)), "untrained reliability is exactly 0"
     grid = module(TensorDict({"observation": obs.reshape(3, 4, -1)}, batch_size=[3, 4]))
-    assert grid["reliability_input"].shape == (3, 4) and grid["action_value"].shape == (3, 4, pm.N_ACTIONS)
+    assert grid["reliability", "input"].shape == (3, 4) and grid["action_value"].shape == (3, 4, pm.N_ACTIONS)
     single = module(env.reset())
-    assert single["reliability"].shape == () and single["action"].shape == (pm.N_ACTIONS,)
+    assert single["reliability", "both"].shape == () and single["action"].shape == (pm.N_ACTIONS,)
     with pytest.raises(ValueError, match="monitor.policy is not this policy"):
-        ReliabilityModule(make_actor(env, 1), module.monitor)
+        ReliabilityModule(make_actor(env, 1), monitor=module.monitor)
     with pytest.raises(ValueError, match="tap must be one of"):
-        ReliabilityModule(actor, module.monitor, tap="nope")
+        ReliabilityModule(actor, monitor=module.monitor, tap="nope")
 
 
 def test_loss_update_matches_monitor_update_and_checkpoint_round_trip(tmp_path) -> None:
@@ -131,7 +131,7 @@ def test_loss_update_matches_monitor_update_and_checkpoint_round_trip(tmp_path) 
     logs_loss = ReliabilityLoss(a.monitor).update(TensorDict({"observation": obs}, batch_size=[64]))
     logs_mon = b.monitor.update(obs)
     for tap in ("input", "features"):
-        assert logs_loss[f"loss_reliability_{tap}"] == pytest.approx(logs_mon[f"reliability/{tap}/loss"], rel=1e-6)
+        assert logs_loss[f"loss/reliability/{tap}"] == pytest.approx(logs_mon[f"loss/reliability/{tap}"], rel=1e-6)
     for (ka, va), (kb, vb) in zip(a.monitor.state_dict().items(), b.monitor.state_dict().items()):
         torch.testing.assert_close(va, vb, msg=ka)
     save_checkpoint(a.monitor, tmp_path / "m.safetensors")
@@ -153,7 +153,7 @@ def test_switch_module_picks_the_more_reliable_policy() -> None:
     assert bool((td["policy_index"] == 1).all()), "untrained policy 0 has reliability 0 everywhere"
     one = modules[1](TensorDict({"observation": near[:32]}, batch_size=[32]))
     assert torch.equal(td["action"], one["action"]) and torch.equal(td["action_value"], one["action_value"])
-    torch.testing.assert_close(td["reliability"], one["reliability"])
+    torch.testing.assert_close(td["reliability", "both"], one["reliability", "both"])
     tie = ReliabilitySwitchModule([modules[0], modules[0]])(TensorDict({"observation": near[:4]}, batch_size=[4]))
     assert bool((tie["policy_index"] == 0).all()), "ties go to the first policy"
 

@@ -13,9 +13,9 @@ import pytest
 import torch
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
-import reliability_wrapper.envs as envs
-from reliability_wrapper.envs import FORCES, PointMassGoalEnv, PointMassVecEnv, decode_observation, make_sb3_vec_env
-from reliability_wrapper.envs.vector import INFO_KEYS
+import reliability_wrapper.pointmass as envs
+from reliability_wrapper.pointmass import FORCES, PointMassGoalEnv, PointMassVecEnv, decode_observation, make_sb3_vec_env
+from reliability_wrapper.pointmass.vector import INFO_KEYS
 
 torch.set_num_threads(1)
 ROOT = Path(__file__).resolve().parents[1]

@@ -41,6 +41,7 @@ except ImportError as exc:  # pragma: no cover - exercised only without SB3
 from ..checkpoint import load_checkpoint, read_manifest, save_checkpoint
 from ..monitor import ReliabilityMonitor
 from ..samplers import BoxSampler, Sampler
+from ..types import SamplerLike
 from ..taps import TapSpec, as_spec, input_of, output_of
 
 __all__ = [
@@ -137,7 +138,7 @@ def default_sampler(model: BaseAlgorithm) -> Sampler:
 
 def make_monitor(
     model: BaseAlgorithm,
-    sampler: Sampler | Callable[[int, torch.Generator], torch.Tensor] | None = None,
+    sampler: SamplerLike | None = None,
     *,
     taps: Mapping[str, nn.Module | TapSpec] | None = None,
     rnd: bool = True,
@@ -177,7 +178,7 @@ class ReliabilityCallback(BaseCallback):
     updates on ``batch_size`` observations drawn, with replacement, from the replay buffer
     (off-policy) or the current rollout buffer (on-policy). Indices come from a dedicated
     ``numpy.random.Generator`` seeded from the monitor's seed, so the agent's learning is
-    unchanged. Logs ``reliability/<tap>/<term>`` and ``rnd/<tap>/loss`` through SB3's logger.
+    unchanged. Logs ``<term>/reliability/<tap>`` and ``loss/rnd/<tap>`` (:mod:`reliability_wrapper.keys`) through SB3's logger.
 
     :param monitor: the monitor built on this agent (see :func:`make_monitor`).
     :param train_freq: calls of ``_on_step`` (vector-env steps) between updates. The default 64
@@ -268,7 +269,7 @@ class ReliableModel:
     def __init__(
         self,
         model: BaseAlgorithm,
-        sampler: Sampler | Callable[[int, torch.Generator], torch.Tensor] | None = None,
+        sampler: SamplerLike | None = None,
         *,
         monitor: ReliabilityMonitor | None = None,
         **monitor_kwargs: Any,
@@ -300,7 +301,7 @@ class ReliableModel:
         :param episode_start: passed through.
         :param deterministic: passed through.
         :return: ``(action, state, info)`` with ``info["reliability"][tap]`` (higher = more
-            trustworthy) and ``info["uncertainty"][tap]`` (RND, higher = less known), each
+            trustworthy) and ``info["rnd"][tap]`` (RND, higher = less known), each
             ``(n_envs,)`` for a batch and a 0-d array for a single observation.
         """
         obs_tensor, vectorized = self.model.policy.obs_to_tensor(observation)
@@ -315,7 +316,7 @@ class ReliableModel:
         def out(values: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
             return {k: (v.cpu().numpy() if vectorized else v.cpu().numpy().reshape(())) for k, v in values.items()}
 
-        return action, state, {"reliability": out(scores.reliability), "uncertainty": out(scores.uncertainty)}
+        return action, state, {"reliability": out(scores.reliability), "rnd": out(scores.rnd)}
 
     def save(self, path: str | os.PathLike[str]) -> tuple[Path, Path]:
         """Write ``<path>.zip`` (plain ``model.save``) and ``<path>.reliability.safetensors``.
@@ -331,7 +332,7 @@ class ReliableModel:
         cls,
         path: str | os.PathLike[str],
         algo: type[BaseAlgorithm],
-        sampler: Sampler | Callable[[int, torch.Generator], torch.Tensor] | None = None,
+        sampler: SamplerLike | None = None,
         *,
         taps: Callable[[BaseAlgorithm], Mapping[str, nn.Module | TapSpec]] | None = None,
         env: Any = None,

@@ -2,8 +2,8 @@
 
 Reliability is **higher = more trustworthy**, in ``[0, 1]``; RND uncertainty is **higher =
 less known**. :class:`ReliabilityModule` runs any TorchRL policy (``QValueActor``,
-``TensorDictModule``, ``TensorDictSequential``) and writes ``"reliability"`` plus one
-``"reliability_<tap>"`` (and ``"rnd_<tap>"``) key per tap into the TensorDict, so it sits
+``TensorDictModule``, ``TensorDictSequential``) and writes the nested keys
+``("reliability", <tap>)`` (and ``("rnd", <tap>)``) per tap and ``"both"`` into the TensorDict, so it sits
 inside a ``Collector`` and its keys land in the replay buffer. :class:`ReliabilityLoss`
 trains the estimators from replay samples (never the policy). :class:`ReliabilitySwitchModule`
 acts, per state, with the most reliable of several policies.
@@ -11,18 +11,18 @@ acts, per state, with the most reliable of several policies.
 Typical use::
 
     actor = QValueActor(MLP(out_features=n, num_cells=[64]), in_keys=["observation"], spec=env.action_spec)
-    scored = ReliabilityModule(actor, make_monitor(actor, sampler))
+    scored = ReliabilityModule(actor, sampler)          # builds the monitor on the actor
     policy = TensorDictSequential(scored, EGreedyModule(env.action_spec))
     collector = Collector(env, policy, frames_per_batch=..., total_frames=...)
-    rel_loss = ReliabilityLoss(scored.monitor)
+    rel_loss = ReliabilityLoss(scored)
     for data in collector:
-        buffer.extend(data)                  # data["reliability"] is there
+        buffer.extend(data)                  # data["reliability", "both"] is there
         rel_loss.update(buffer.sample())     # one estimator step
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import torch
@@ -37,14 +37,14 @@ except ImportError as exc:  # pragma: no cover - exercised only without TorchRL
         "reliability_wrapper.integrations.torchrl needs torchrl and tensordict: pip install 'reliability-wrapper[torchrl]'"
     ) from exc
 
-from ..monitor import BOTH, ReliabilityMonitor
-from ..samplers import Sampler
+from ..keys import BOTH, LOSS, RELIABILITY, RND, nested_key
+from ..monitor import ReliabilityMonitor
+from ..types import NestedKey, SamplerLike
 from ..switch import Criterion, by_reliability, choose
 from ..taps import TapSpec, as_spec, input_of
 
 __all__ = ["ReliabilityLoss", "ReliabilityModule", "ReliabilitySwitchModule", "discover_taps", "make_monitor"]
 
-NestedKey = str | tuple[str, ...]
 
 
 def discover_taps(
@@ -69,7 +69,7 @@ def discover_taps(
 
 def make_monitor(
     policy: TensorDictModuleBase,
-    sampler: Sampler | Callable[[int, torch.Generator], torch.Tensor],
+    sampler: SamplerLike | None = None,
     *,
     taps: Mapping[str, nn.Module | TapSpec] | None = None,
     observation_key: NestedKey = "observation",
@@ -80,7 +80,7 @@ def make_monitor(
     The monitor's ``output`` is the policy's output TensorDict.
 
     :param policy: the TorchRL policy module.
-    :param sampler: irrelevant-state sampler ``(n, generator) -> observations``.
+    :param sampler: irrelevant-state sampler ``(n, generator) -> observations`` (required for now).
     :param taps: replaces :func:`discover_taps`.
     :param observation_key: where the policy reads the observation.
     :param monitor_kwargs: more keyword arguments of :class:`ReliabilityMonitor` (``rnd``, ``seed``, ...).
@@ -90,46 +90,53 @@ def make_monitor(
     def forward(obs: torch.Tensor) -> TensorDictBase:
         return policy(TensorDict({observation_key: obs}, batch_size=obs.shape[:1], device=obs.device))
 
+    if sampler is None:
+        raise ValueError("make_monitor needs sampler=: e.g. BoxSampler(low, high) or GaussianSampler.fit(observations)")
     taps = taps if taps is not None else discover_taps(policy)
     return ReliabilityMonitor(policy, sampler, taps, forward=forward, **monitor_kwargs)
 
 
-def _scores_to(td: TensorDictBase, scores: Any, key: NestedKey, tap: str, rnd: bool) -> None:
+def _scores_to(td: TensorDictBase, scores: Any, rnd: bool) -> None:
     shape = td.batch_size
     for name, value in scores.reliability.items():
-        td.set(f"reliability_{name}", value.reshape(shape))
+        td.set(nested_key(RELIABILITY, name), value.reshape(shape))
     if rnd:
-        for name, value in scores.uncertainty.items():
-            td.set(f"rnd_{name}", value.reshape(shape))
-    td.set(key, scores.reliability[tap].reshape(shape))
+        for name, value in scores.rnd.items():
+            td.set(nested_key(RND, name), value.reshape(shape))
 
 
 class ReliabilityModule(TensorDictModuleBase):
     """Run a TorchRL policy and write its reliability into the TensorDict (one policy pass).
 
-    Writes ``out_key`` (default ``"reliability"``: the ``"both"`` score, or the only tap's),
-    ``"reliability_<tap>"`` per tap (and ``"both"``) and, with RND, ``"rnd_<tap>"``, each of the
-    TensorDict's batch shape. The policy's own outputs are unchanged.
+    Writes ``("reliability", <tap>)`` per tap and ``"both"`` and, with RND, ``("rnd", <tap>)``,
+    each of the TensorDict's batch shape. The policy's own outputs are unchanged.
 
     :param policy: a ``TensorDictModuleBase`` (``QValueActor``, ``TensorDictSequential``, ...).
-    :param monitor: a monitor on ``policy`` (see :func:`make_monitor`).
-    :param out_key: the key of the main reliability score.
-    :param tap: which tap's score goes to ``out_key``; default ``"both"`` when there are several.
+    :param sampler: irrelevant-state sampler; the module builds its monitor with
+        :func:`make_monitor` (``monitor_kwargs`` go there). Or pass ``monitor=`` instead.
+    :param monitor: a monitor already on ``policy`` (see :func:`make_monitor`).
+    :param tap: the tap a switch ranks by; default ``"both"`` when there are several.
     :param rnd: also write the RND uncertainties.
+    :param monitor_kwargs: more keyword arguments of :func:`make_monitor` (``taps``, ``seed``, ...).
     """
 
     def __init__(
         self,
         policy: TensorDictModuleBase,
-        monitor: ReliabilityMonitor,
+        sampler: SamplerLike | None = None,
         *,
-        out_key: NestedKey = "reliability",
+        monitor: ReliabilityMonitor | None = None,
         tap: str | None = None,
         rnd: bool = True,
+        **monitor_kwargs: Any,
     ) -> None:
         super().__init__()
         if not TensorDictModuleBase.is_tdmodule_compatible(policy):
             raise TypeError(f"policy must be a TensorDict module with in_keys/out_keys, got {type(policy).__name__}")
+        if monitor is None:
+            monitor = make_monitor(policy, sampler, **monitor_kwargs)
+        elif sampler is not None or monitor_kwargs:
+            raise TypeError("pass either monitor= or a sampler (and make_monitor's keyword arguments), not both")
         if monitor.policy is not policy:
             raise ValueError("monitor.policy is not this policy; build it with make_monitor(policy, sampler)")
         names = list(monitor.feature_sizes) + ([BOTH] if len(monitor.feature_sizes) > 1 else [])
@@ -138,11 +145,10 @@ class ReliabilityModule(TensorDictModuleBase):
             raise ValueError(f"tap must be one of {names}, got {self.tap!r}")
         self.policy = policy
         object.__setattr__(self, "monitor", monitor)  # kept beside, not inside: save it with save_checkpoint
-        self.out_key = out_key
         self.rnd = rnd and bool(len(monitor.rnd))
         self.in_keys = list(policy.in_keys)
-        extra = [f"reliability_{n}" for n in names] + ([f"rnd_{n}" for n in names] if self.rnd else [])
-        self.out_keys = list(policy.out_keys) + [out_key] + extra
+        extra = [nested_key(RELIABILITY, n) for n in names] + ([nested_key(RND, n) for n in names] if self.rnd else [])
+        self.out_keys = list(policy.out_keys) + extra
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Run the policy under the monitor's capture and write the scores.
@@ -155,7 +161,7 @@ class ReliabilityModule(TensorDictModuleBase):
         with self.monitor.capture() as feats:
             flat = self.policy(flat)
         scores = self.monitor.score_features(feats)
-        _scores_to(flat, scores, self.out_key, self.tap, self.rnd)
+        _scores_to(flat, scores, self.rnd)
         tensordict.update(flat.reshape(shape) if len(shape) != 1 else flat)
         return tensordict
 
@@ -163,23 +169,27 @@ class ReliabilityModule(TensorDictModuleBase):
 class ReliabilityLoss(LossModule):
     """Train a monitor's estimators (reliability and RND) from replay samples; the policy is untouched.
 
-    ``forward`` returns differentiable ``loss_reliability_<tap>`` and ``loss_rnd_<tap>`` that
+    ``forward`` returns differentiable ``("loss", "reliability", <tap>)`` and ``("loss", "rnd", <tap>)`` that
     depend on the estimators' parameters only (the policy's features are computed without
     grad); :meth:`update` takes one step with each estimator's own optimiser, the same step
     as :meth:`ReliabilityMonitor.update`. Irrelevant states come from the monitor's sampler
     and generator.
 
-    :param monitor: the monitor to train (registered as a submodule: ``parameters()`` are the estimators').
+    :param scored: the :class:`ReliabilityModule` (or its monitor) to train; the monitor is registered
+        as a submodule, so ``parameters()`` are the estimators'.
     :param observation_key: where replay samples hold the trained observation.
     """
 
-    def __init__(self, monitor: ReliabilityMonitor, observation_key: NestedKey = "observation") -> None:
+    def __init__(self, scored: ReliabilityModule | ReliabilityMonitor, observation_key: NestedKey = "observation") -> None:
         super().__init__()
+        monitor = scored.monitor if isinstance(scored, ReliabilityModule) else scored
+        if not isinstance(monitor, ReliabilityMonitor):
+            raise TypeError(f"expected a ReliabilityModule or ReliabilityMonitor, got {type(scored).__name__}")
         self.monitor = monitor
         self.observation_key = observation_key
         self.in_keys = [observation_key]
         taps = list(monitor.feature_sizes)
-        self.out_keys = [f"loss_reliability_{n}" for n in taps] + [f"loss_rnd_{n}" for n in monitor.rnd]
+        self.out_keys = [(LOSS, RELIABILITY, n) for n in taps] + [(LOSS, RND, n) for n in monitor.rnd]
 
     def _observations(self, tensordict: TensorDictBase) -> torch.Tensor:
         obs = tensordict.get(self.observation_key, None)
@@ -189,7 +199,7 @@ class ReliabilityLoss(LossModule):
         return obs.reshape(-1, *obs.shape[tensordict.batch_dims:])
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Loss terms of one replay batch; also ``reliability_trained_<tap>`` (mean, detached).
+        """Loss terms of one replay batch; also ``("reliability", <tap>)``, the batch's mean (detached).
 
         :param tensordict: a replay sample with ``observation_key``.
         :return: a TensorDict of scalars.
@@ -201,10 +211,10 @@ class ReliabilityLoss(LossModule):
         n, out = obs.shape[0], {}
         for name, est in monitor.reliability.items():
             terms = est.loss(feats[name][:n], feats[name][n:])
-            out[f"loss_reliability_{name}"] = terms["loss"]
-            out[f"reliability_trained_{name}"] = -terms["improve"].detach()
+            out[(LOSS, RELIABILITY, name)] = terms["loss"]
+            out[nested_key(RELIABILITY, name)] = -terms["improve"].detach()
         for name, est in monitor.rnd.items():
-            out[f"loss_rnd_{name}"] = est.loss(feats[name][:n])["loss"]
+            out[(LOSS, RND, name)] = est.loss(feats[name][:n])["loss"]
         return TensorDict(out, batch_size=[])
 
     def update(self, tensordict: TensorDictBase) -> dict[str, float]:
@@ -220,7 +230,7 @@ class ReliabilityLoss(LossModule):
         for est in ests:
             est.optimizer.step()
             est.updates_ += 1
-        return {k: float(v.detach()) for k, v in losses.items()}
+        return {"/".join(k): float(v.detach()) for k, v in losses.items(include_nested=True, leaves_only=True)}
 
 
 class ReliabilitySwitchModule(TensorDictModuleBase):
@@ -255,7 +265,7 @@ class ReliabilitySwitchModule(TensorDictModuleBase):
         self.policies = nn.ModuleList(policies)
         self.criterion = criterion if criterion is not None else by_reliability(taps.pop())
         self.action_key = action_key
-        self.copy_keys = [action_key, *copy_keys, policies[0].out_key]
+        self.copy_keys = [action_key, *copy_keys, nested_key(RELIABILITY, policies[0].tap)]
         self.in_keys = sorted({k for p in policies for k in p.in_keys}, key=str)
         self.out_keys = [*self.copy_keys, "policy_index", "switch_values"]
 
@@ -273,7 +283,7 @@ class ReliabilitySwitchModule(TensorDictModuleBase):
             with module.monitor.capture() as feats:
                 td = module.policy(td)
             scores = module.monitor.score_features(feats)
-            _scores_to(td, scores, module.out_key, module.tap, False)
+            _scores_to(td, scores, False)
             runs.append(td)
             outputs.append(scores)
         values = self.criterion(outputs)

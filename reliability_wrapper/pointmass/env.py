@@ -1,7 +1,7 @@
 """The point-mass goal task of Yoshioka & Hashimoto (Sec. 3.1-3.3, Eqs. 4-13, 19).
 
 One gymnasium env, :class:`PointMassGoalEnv`, and the numpy functions it is built
-from. The batched env in :mod:`reliability_wrapper.envs.vector` calls the same
+from. The batched env in :mod:`reliability_wrapper.pointmass.vector` calls the same
 functions on ``(B, ...)`` arrays, so both produce the same numbers.
 
 Physics (semi-implicit Euler, ``dt = 1``, ``m = 10``, ``kappa = 2``):

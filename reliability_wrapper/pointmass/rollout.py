@@ -17,9 +17,9 @@ from typing import Any
 import numpy as np
 from scipy.stats import binned_statistic_2d
 
-from .envs.pointmass import FORCES, MAX_STEPS, N_ACTIONS, OBS_DIM, decode_observation, grid_starts, ring_starts
-from .envs.pointmass import is_outside as _is_outside
-from .envs.vector import PointMassBatch
+from .env import MAX_STEPS, N_ACTIONS, grid_starts, ring_starts
+from .env import is_outside as _is_outside
+from .vector import PointMassBatch
 
 PolicyOutput = np.ndarray | tuple[np.ndarray, Mapping[str, np.ndarray]]
 Policy = Callable[[np.ndarray], PolicyOutput]
@@ -250,22 +250,3 @@ def score_map(
     mean = binned_statistic_2d(xy[:, 0], xy[:, 1], vals, statistic="mean", bins=[nx, ny], range=rng)
     count = binned_statistic_2d(xy[:, 0], xy[:, 1], vals, statistic="count", bins=[nx, ny], range=rng)
     return ScoreMap(mean.statistic.T.copy(), count.statistic.T.astype(np.int64), mean.x_edge, mean.y_edge, key)
-
-
-def goal_seeking_policy(damping: float = 0.5) -> Policy:
-    """A hand-written controller: the force best aligned with ``unit(goal - p) - damping v / 5``.
-
-    :param damping: weight of the velocity damping term.
-    :return: a batched policy (no scores).
-    """
-
-    def policy(obs: np.ndarray) -> np.ndarray:
-        if obs.ndim != 2 or obs.shape[1] != OBS_DIM:
-            raise ValueError(f"expected observations of shape (n, {OBS_DIM}), got {obs.shape}")
-        pos, vel = decode_observation(obs)
-        to_goal = -pos
-        norm = np.linalg.norm(to_goal, axis=1, keepdims=True)
-        u = to_goal / np.maximum(norm, 1e-12) - damping * vel / 5.0
-        return np.argmax(u @ FORCES[1:].T, axis=1) + 1
-
-    return policy

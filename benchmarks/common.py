@@ -21,8 +21,8 @@ import numpy as np
 import torch
 
 from reliability_wrapper import ReliabilityMonitor
-from reliability_wrapper.envs import grid_starts, ring_starts
-from reliability_wrapper.evaluation import RolloutResult, rollout
+from reliability_wrapper.pointmass import grid_starts, ring_starts
+from reliability_wrapper.pointmass import RolloutResult, rollout
 
 SamplerFn = Callable[[int, torch.Generator], torch.Tensor]
 
@@ -151,7 +151,7 @@ def train_sb3(cfg: AgentConfig, seed: int, quadrant: int | None, samplers: dict[
     from stable_baselines3 import DQN
     from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
-    from reliability_wrapper.envs import make_sb3_vec_env
+    from reliability_wrapper.pointmass import make_sb3_vec_env
     from reliability_wrapper.integrations.sb3 import ReliabilityCallback, make_monitor
 
     steps = cfg.full_steps if quadrant is None else cfg.quadrant_steps
@@ -223,7 +223,7 @@ def train_torchrl(cfg: AgentConfig, seed: int, quadrant: int | None, samplers: d
     from torchrl.modules import MLP, EGreedyModule, QValueActor
     from torchrl.objectives import DQNLoss, SoftUpdate
 
-    from reliability_wrapper.envs import PointMassVecEnv
+    from reliability_wrapper.pointmass import PointMassVecEnv
     from reliability_wrapper.integrations.torchrl import ReliabilityLoss, ReliabilityModule, make_monitor
 
     steps = cfg.full_steps if quadrant is None else cfg.quadrant_steps
@@ -238,7 +238,7 @@ def train_torchrl(cfg: AgentConfig, seed: int, quadrant: int | None, samplers: d
     frames_per_batch = cfg.n_envs
     greedy = EGreedyModule(env.action_spec, eps_init=1.0, eps_end=cfg.exploration_final_eps,
                            annealing_num_steps=int(cfg.exploration_fraction * steps))
-    policy = TensorDictSequential(ReliabilityModule(actor, main), greedy)
+    policy = TensorDictSequential(ReliabilityModule(actor, monitor=main), greedy)
     collector = Collector(env, policy, frames_per_batch=frames_per_batch, total_frames=steps, init_random_frames=cfg.learning_starts)
     buffer = ReplayBuffer(storage=LazyTensorStorage(cfg.buffer_size), batch_size=cfg.batch_size)
     loss = DQNLoss(actor, action_space=env.action_spec, delay_value=True)

@@ -14,10 +14,10 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import torch  # noqa: E402
 
-from reliability_wrapper.envs import decode_observation  # noqa: E402
-from reliability_wrapper.evaluation import ScoreMap, evaluate_grid, goal_seeking_policy, rollout, score_map  # noqa: E402
-from reliability_wrapper.metrics import goal_ratio_by_bin  # noqa: E402
-from reliability_wrapper.plots import plot_goal_ratio, plot_score_map, plot_score_maps, plot_trajectories  # noqa: E402
+from reliability_wrapper.pointmass import decode_observation  # noqa: E402
+from reliability_wrapper.pointmass import ScoreMap, evaluate_grid, goal_seeking_policy, rollout, score_map  # noqa: E402
+from reliability_wrapper.metrics import goal_ratio_by_bin# noqa: E402
+from reliability_wrapper.pointmass.plots import plot_goal_ratio, plot_score_map, plot_score_maps, plot_trajectories  # noqa: E402
 
 torch.set_num_threads(1)
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

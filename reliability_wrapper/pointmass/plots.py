@@ -20,8 +20,8 @@ from matplotlib.figure import Figure
 from matplotlib.image import AxesImage
 from matplotlib.patches import Circle, Rectangle
 
-from .envs.pointmass import ARENA_HALF, GOAL_RADIUS
-from .evaluation import GRID_EXTENT, RolloutResult, ScoreMap
+from .env import ARENA_HALF, GOAL_RADIUS, RING_INNER, RING_OUTER
+from .rollout import GRID_EXTENT, RolloutResult, ScoreMap
 
 PathLike = str | Path
 
@@ -30,7 +30,7 @@ def _arena(ax: Axes, show_ring: bool = False) -> None:
     ax.add_patch(Rectangle((-ARENA_HALF, -ARENA_HALF), 2 * ARENA_HALF, 2 * ARENA_HALF, fill=False, color="0.3", lw=1))
     ax.add_patch(Circle((0.0, 0.0), GOAL_RADIUS, color="k"))
     if show_ring:
-        for r in (200.0, 300.0):
+        for r in (RING_INNER, RING_OUTER):
             ax.add_patch(Circle((0.0, 0.0), r, fill=False, ls="--", color="0.5", lw=0.8))
 
 

@@ -1,22 +1,21 @@
 """Many copies of the point-mass task stepped at once in numpy.
 
 - :class:`PointMassBatch`: the numpy core (state arrays, one vectorised step, no
-  autoreset); :mod:`reliability_wrapper.evaluation` rolls out from it directly.
+  autoreset); :mod:`reliability_wrapper.pointmass.rollout` rolls out from it directly.
 - :class:`PointMassVecEnv`: a :class:`gymnasium.vector.VectorEnv` with autoreset in
   ``SAME_STEP`` mode (what TorchRL's ``GymWrapper`` accepts), laid out like
   :class:`gymnasium.vector.SyncVectorEnv`: ``infos["final_obs"]`` and
   ``infos["final_info"]`` with their ``_``-masks on the steps that end episodes.
-- :func:`make_sb3_vec_env`: an SB3 ``VecEnv`` over it (SB3 is imported only there).
+- :mod:`reliability_wrapper.pointmass.sb3`: an SB3 ``VecEnv`` over it.
 
-The step uses the functions of :mod:`reliability_wrapper.envs.pointmass`, so its
-numbers equal :class:`~reliability_wrapper.envs.pointmass.PointMassGoalEnv`'s for
+The step uses the functions of :mod:`reliability_wrapper.pointmass.env`, so its
+numbers equal :class:`~reliability_wrapper.pointmass.env.PointMassGoalEnv`'s for
 the same starts and actions. Copy ``i`` draws its ring starts from its own
 generator, seeded with ``seed + i`` like ``SyncVectorEnv`` seeds its envs.
 """
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -27,7 +26,7 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from .pointmass import (
+from .env import (
     FRAME_DIM,
     GOAL_RADIUS,
     MAX_STEPS,
@@ -141,7 +140,7 @@ class PointMassBatch:
 
 
 class PointMassVecEnv(VectorEnv):
-    """Batched :class:`~reliability_wrapper.envs.pointmass.PointMassGoalEnv` (gymnasium vector API).
+    """Batched :class:`~reliability_wrapper.pointmass.env.PointMassGoalEnv` (gymnasium vector API).
 
     Autoreset is ``SAME_STEP``: the observation returned on an ending step is the
     next episode's first one; the ending observation is in ``infos["final_obs"]``
@@ -282,106 +281,3 @@ class PointMassVecEnv(VectorEnv):
         for row, i in enumerate(idx):
             pos[row] = ring_starts(1, self._rngs[i], self.quadrant)[0]
         self._core.set_state(idx, pos)
-
-
-@functools.cache
-def _sb3_adapter_class() -> type:
-    try:
-        from stable_baselines3.common.vec_env import VecEnv
-    except ImportError as exc:  # pragma: no cover - depends on the environment
-        raise ImportError("make_sb3_vec_env needs stable-baselines3: pip install 'reliability-wrapper[sb3]'") from exc
-
-    class PointMassSB3VecEnv(VecEnv):
-        """SB3 ``VecEnv`` over :class:`PointMassVecEnv`.
-
-        ``dones = terminated | truncated``; on a done copy the info has
-        ``terminal_observation`` and ``TimeLimit.truncated`` (truncated and not
-        terminated) and describes the ending state; the returned observation is the
-        next episode's first. Attributes are shared by all copies: ``get_attr``
-        returns the vector env's value once per index, ``set_attr`` and
-        ``env_method`` act on the vector env once.
-
-        :param venv: the batched env to adapt.
-        """
-
-        def __init__(self, venv: PointMassVecEnv) -> None:
-            self.venv = venv
-            self._actions: np.ndarray | None = None
-            super().__init__(venv.num_envs, venv.single_observation_space, venv.single_action_space)
-
-        def reset(self) -> np.ndarray:
-            seeds = None if all(s is None for s in self._seeds) else list(self._seeds)
-            obs, info = self.venv.reset(seed=seeds, options=self._venv_options())
-            self.reset_infos = self._per_env(info, np.zeros(self.num_envs, dtype=bool), {})
-            self._reset_seeds()
-            self._reset_options()
-            return obs
-
-        def _venv_options(self) -> dict[str, Any] | None:
-            opts = self._options
-            if not any(opts):
-                return None
-            if all(set(o) == {"start"} for o in opts):
-                return {"starts": np.stack([np.asarray(o["start"], dtype=np.float64) for o in opts])}
-            raise ValueError(f"per-env reset options must each be exactly {{'start': (x, y)}}, got {opts[:2]}...")
-
-        def step_async(self, actions: np.ndarray) -> None:
-            self._actions = np.asarray(actions).reshape(self.num_envs)
-
-        def step_wait(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
-            if self._actions is None:
-                raise RuntimeError("call step_async(actions) before step_wait()")
-            obs, reward, terminated, truncated, info = self.venv.step(self._actions)
-            self._actions = None
-            dones = terminated | truncated
-            infos = self._per_env(info, dones, info.get("final_info", {}))
-            for i in np.flatnonzero(dones):
-                infos[i]["terminal_observation"] = info["final_obs"][i]
-                infos[i]["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
-            return obs, reward.astype(np.float32), dones, infos
-
-        def _per_env(self, info: dict[str, Any], dones: np.ndarray, final: dict[str, Any]) -> list[dict[str, Any]]:
-            cols = {k: np.where(dones, final[k], info[k]) if final else info[k] for k in ("distance", "reached")}
-            cols["position"] = np.where(dones[:, None], final["position"], info["position"]) if final else info["position"]
-            return [
-                {
-                    "position": cols["position"][i].copy(),
-                    "distance": float(cols["distance"][i]),
-                    "reached": bool(cols["reached"][i]),
-                    "is_success": bool(cols["reached"][i]),
-                }
-                for i in range(self.num_envs)
-            ]
-
-        def close(self) -> None:
-            self.venv.close()
-
-        def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
-            return [getattr(self.venv, attr_name)] * len(self._get_indices(indices))
-
-        def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
-            setattr(self.venv, attr_name, value)
-
-        def env_method(self, method_name: str, *method_args: Any, indices: Any = None, **method_kwargs: Any) -> list:
-            result = getattr(self.venv, method_name)(*method_args, **method_kwargs)
-            return [result] * len(self._get_indices(indices))
-
-        def env_is_wrapped(self, wrapper_class: type, indices: Any = None) -> list[bool]:
-            return [False] * len(self._get_indices(indices))
-
-    return PointMassSB3VecEnv
-
-
-def make_sb3_vec_env(num_envs: int, seed: int | None = None, **env_kwargs: Any) -> Any:
-    """An SB3 ``VecEnv`` of ``num_envs`` batched copies (imports stable-baselines3 here).
-
-    :param num_envs: number of copies.
-    :param seed: if given, copy ``i`` is seeded with ``seed + i`` at the first ``reset()``.
-    :param env_kwargs: passed to :class:`PointMassVecEnv` (``quadrant``, ``start``,
-        ``terminate_outside``, ``max_steps``).
-    :return: the SB3 ``VecEnv``.
-    """
-    venv = _sb3_adapter_class()(PointMassVecEnv(num_envs, **env_kwargs))
-    if seed is not None:
-        venv.seed(seed)
-    return venv

@@ -2,7 +2,7 @@
 
 Uniform noise over the 20-d observation box gives frame stacks no trajectory
 produces, and an evaluator trained against it learns "coherent vs incoherent"
-instead of "visited vs not visited" (NOTES.md). :class:`ConsistentStateSampler`
+instead of "visited vs not visited" (see docs/method.md). :class:`ConsistentStateSampler`
 draws states the point mass could be in: a position uniform on a square wider
 than the arena, a velocity uniform on the disc up to terminal speed, and the four
 past frames rolled back at that constant velocity.
@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import torch
 
-from .pointmass import FRAME_DIM, GOAL, N_FRAMES, OBS_DIM, POS_SCALE, TERMINAL_SPEED, VEL_SCALE
+from .env import FRAME_DIM, GOAL, N_FRAMES, OBS_DIM, POS_SCALE, TERMINAL_SPEED, VEL_SCALE
 
 
 def consistent_frames(pos: torch.Tensor, vel: torch.Tensor) -> torch.Tensor:

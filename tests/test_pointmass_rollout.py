@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from reliability_wrapper.envs import PointMassGoalEnv, decode_observation, grid_starts
-from reliability_wrapper.evaluation import evaluate_grid, evaluate_ring, goal_seeking_policy, rollout, score_map
-from reliability_wrapper.metrics import on_ring
+from reliability_wrapper.pointmass import PointMassGoalEnv, decode_observation, grid_starts
+from reliability_wrapper.pointmass import evaluate_grid, evaluate_ring, goal_seeking_policy, rollout, score_map
+from reliability_wrapper.pointmass import on_ring
 
 torch.set_num_threads(1)
 
