@@ -58,11 +58,11 @@ from torch import nn
 
 from ._pair import guarded_step
 from ._validation import as_batch
+from .keys import BOTH
 from .estimator import ReliabilityEstimator, softsign_distance
 from .networks import ACTIVATIONS
 from .rnd import RNDEstimator
 
-BOTH = "both"
 _ACTS = tuple(ACTIVATIONS.values())
 
 

@@ -42,6 +42,7 @@ from .._validation import ReliabilityInputError
 from ..checkpoint import CheckpointError, load_checkpoint, read_manifest, save_checkpoint, state_digest
 from ..monitor import ReliabilityMonitor
 from ..samplers import BoxSampler, Sampler
+from ..types import SamplerLike
 from ..taps import TapSpec, as_spec, input_of, output_of
 
 __all__ = [
@@ -138,7 +139,7 @@ def default_sampler(model: BaseAlgorithm) -> Sampler:
 
 def make_monitor(
     model: BaseAlgorithm,
-    sampler: Sampler | Callable[[int, torch.Generator], torch.Tensor] | None = None,
+    sampler: SamplerLike | None = None,
     *,
     taps: Mapping[str, nn.Module | TapSpec] | None = None,
     rnd: bool = True,
@@ -178,7 +179,7 @@ class ReliabilityCallback(BaseCallback):
     updates on ``batch_size`` observations drawn, with replacement, from the replay buffer
     (off-policy) or the current rollout buffer (on-policy). Indices come from a dedicated
     ``numpy.random.Generator`` seeded from the monitor's seed, so the agent's learning is
-    unchanged. Logs ``reliability/<tap>/<term>`` and ``rnd/<tap>/loss`` through SB3's logger.
+    unchanged. Logs ``<term>/reliability/<tap>`` and ``loss/rnd/<tap>`` (:mod:`reliability_wrapper.keys`) through SB3's logger.
 
     :param monitor: the monitor built on this agent (see :func:`make_monitor`).
     :param train_freq: calls of ``_on_step`` (vector-env steps) between updates. The default 64
@@ -279,7 +280,7 @@ class ReliableModel:
     def __init__(
         self,
         model: BaseAlgorithm,
-        sampler: Sampler | Callable[[int, torch.Generator], torch.Tensor] | None = None,
+        sampler: SamplerLike | None = None,
         *,
         monitor: ReliabilityMonitor | None = None,
         **monitor_kwargs: Any,
@@ -315,7 +316,7 @@ class ReliableModel:
         :param episode_start: passed through.
         :param deterministic: passed through (SB3's default, ``False``).
         :return: ``(action, state, info)`` with ``info["reliability"][tap]`` (higher = more
-            trustworthy) and ``info["uncertainty"][tap]`` (RND, higher = less known), each
+            trustworthy) and ``info["rnd"][tap]`` (RND, higher = less known), each
             ``(n_envs,)`` for a batch and a 0-d array for a single observation.
         """
         obs_tensor, vectorized = self.model.policy.obs_to_tensor(observation)
@@ -336,7 +337,7 @@ class ReliableModel:
         def out(values: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
             return {k: (v.cpu().numpy() if vectorized else v.cpu().numpy().reshape(())) for k, v in values.items()}
 
-        return action, state, {"reliability": out(scores.reliability), "uncertainty": out(scores.uncertainty)}
+        return action, state, {"reliability": out(scores.reliability), "rnd": out(scores.rnd)}
 
     def save(self, path: str | os.PathLike[str]) -> tuple[Path, Path]:
         """Write ``<path>.zip`` (plain ``model.save``) and ``<path>.reliability.safetensors``.
@@ -352,7 +353,7 @@ class ReliableModel:
         cls,
         path: str | os.PathLike[str],
         algo: type[BaseAlgorithm],
-        sampler: Sampler | Callable[[int, torch.Generator], torch.Tensor] | None = None,
+        sampler: SamplerLike | None = None,
         *,
         taps: Callable[[BaseAlgorithm], Mapping[str, nn.Module | TapSpec]] | None = None,
         env: Any = None,
