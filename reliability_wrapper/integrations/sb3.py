@@ -39,7 +39,7 @@ except ImportError as exc:  # pragma: no cover - exercised only without SB3
     ) from exc
 
 from .._validation import ReliabilityInputError
-from ..checkpoint import CheckpointError, load_checkpoint, read_manifest, save_checkpoint, state_digest
+from ._sb3_sidecar import load_monitor, monitor_path, monitor_settings, save_monitor, zip_path_of
 from ..monitor import ReliabilityMonitor
 from ..samplers import BoxSampler, Sampler
 from ..types import SamplerLike
@@ -56,9 +56,6 @@ __all__ = [
     "policy_forward",
     "save_monitor",
 ]
-
-SUFFIX = ".reliability.safetensors"
-
 
 def _last_linear(module: nn.Module, what: str) -> nn.Linear:
     linears = [m for m in module.modules() if isinstance(m, nn.Linear)]
@@ -344,7 +341,7 @@ class ReliableModel:
 
         :return: the two paths.
         """
-        zip_path = _zip(path)
+        zip_path = zip_path_of(path)
         self.model.save(zip_path)
         return zip_path, save_monitor(self.monitor, zip_path)
 
@@ -371,26 +368,9 @@ class ReliableModel:
         :param load_kwargs: more keyword arguments of ``algo.load``.
         :return: the agent and its monitor, with the saved estimator weights and optimiser state.
         """
-        zip_path = _zip(path)
+        zip_path = zip_path_of(path)
         model = algo.load(zip_path, env=env, **load_kwargs)
-        side = monitor_path(zip_path)
-        manifest = read_manifest(side)
-        binding = {"policy_sha256": state_digest(model.policy)}
-        if manifest.get("bound") != binding:
-            raise CheckpointError(
-                f"{side} was not saved with {zip_path}: it belongs to a policy with other weights "
-                f"(recorded {manifest.get('bound')}, this agent {binding}); save both again with ReliableModel.save"
-            )
-        try:
-            config = manifest["config"]
-            settings = {
-                "rnd": bool(config["rnd"]),
-                "estimator_kwargs": _kwargs(config["reliability"]),
-                "rnd_kwargs": _kwargs(config["rnd"]) if config["rnd"] else None,
-                "seed": int(config["seed"]),
-            }
-        except (KeyError, TypeError, ValueError, AttributeError, StopIteration) as exc:
-            raise CheckpointError(f"{side}: its manifest cannot configure a monitor ({type(exc).__name__}: {exc})") from exc
+        settings = monitor_settings(zip_path, model.policy)
         monitor = make_monitor(model, sampler, taps=taps(model) if taps is not None else None, **settings)
         try:
             load_monitor(zip_path, monitor)
@@ -398,47 +378,3 @@ class ReliableModel:
             monitor.detach()
             raise
         return cls(model, monitor=monitor)
-
-
-def _kwargs(per_tap: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
-    first = dict(next(iter(per_tap.values())))
-    return {k: v for k, v in first.items() if k not in ("in_features", "seed", "custom_network")}
-
-
-def _zip(path: str | os.PathLike[str]) -> Path:
-    path = Path(path)
-    return path if path.suffix == ".zip" else path.with_name(path.name + ".zip")
-
-
-def monitor_path(model_path: str | os.PathLike[str]) -> Path:
-    """``agent.zip`` (or ``agent``) -> ``agent.reliability.safetensors``, beside the SB3 zip."""
-    zip_path = _zip(model_path)
-    return zip_path.with_name(zip_path.name[: -len(".zip")] + SUFFIX)
-
-
-def _binding(monitor: ReliabilityMonitor) -> dict[str, str]:
-    """What ties a sidecar to its agent: the SHA-256 of the policy's weights when it was saved."""
-    return {"policy_sha256": state_digest(monitor.policy)}
-
-
-def save_monitor(monitor: ReliabilityMonitor, model_path: str | os.PathLike[str]) -> Path:
-    """Save the monitor's estimators beside the SB3 zip ``model_path``, bound to the policy's weights.
-
-    The manifest records the SHA-256 of ``monitor.policy``'s ``state_dict``; a load refuses
-    the file for a policy with other weights (another agent's sidecar, or a zip saved again
-    after more training without its sidecar).
-
-    :return: the checkpoint path.
-    """
-    return save_checkpoint(monitor, monitor_path(model_path), bind=_binding(monitor))
-
-
-def load_monitor(model_path: str | os.PathLike[str], into: ReliabilityMonitor) -> ReliabilityMonitor:
-    """Load the estimators saved beside the SB3 zip ``model_path`` into ``into`` (hashes verified).
-
-    :raises CheckpointError: if the file is damaged, or was saved for a policy whose weights
-        differ from ``into.policy``'s.
-    """
-    loaded = load_checkpoint(monitor_path(model_path), into=into, bind=_binding(into))
-    assert isinstance(loaded, ReliabilityMonitor)
-    return loaded

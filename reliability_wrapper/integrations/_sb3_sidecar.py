@@ -1,0 +1,89 @@
+"""The SB3 sidecar: ``agent.reliability.safetensors`` beside ``agent.zip``, bound to the agent's weights.
+
+No SB3 import here: these helpers only name files and read and write checkpoints.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from torch import nn
+
+from ..checkpoint import CheckpointError, load_checkpoint, read_manifest, save_checkpoint, state_digest
+from ..monitor import ReliabilityMonitor
+
+SUFFIX = ".reliability.safetensors"
+
+
+def zip_path_of(path: str | os.PathLike[str]) -> Path:
+    """``agent`` or ``agent.zip`` -> ``agent.zip``."""
+    path = Path(path)
+    return path if path.suffix == ".zip" else path.with_name(path.name + ".zip")
+
+
+def monitor_path(model_path: str | os.PathLike[str]) -> Path:
+    """``agent.zip`` (or ``agent``) -> ``agent.reliability.safetensors``, beside the SB3 zip."""
+    zip_path = zip_path_of(model_path)
+    return zip_path.with_name(zip_path.name[: -len(".zip")] + SUFFIX)
+
+
+def binding(policy: nn.Module) -> dict[str, str]:
+    """What ties a sidecar to its agent: the SHA-256 of the policy's weights when it was saved."""
+    return {"policy_sha256": state_digest(policy)}
+
+
+def save_monitor(monitor: ReliabilityMonitor, model_path: str | os.PathLike[str]) -> Path:
+    """Save the monitor's estimators beside the SB3 zip ``model_path``, bound to the policy's weights.
+
+    The manifest records the SHA-256 of ``monitor.policy``'s ``state_dict``; a load refuses
+    the file for a policy with other weights (another agent's sidecar, or a zip saved again
+    after more training without its sidecar).
+
+    :return: the checkpoint path.
+    """
+    return save_checkpoint(monitor, monitor_path(model_path), bind=binding(monitor.policy))
+
+
+def load_monitor(model_path: str | os.PathLike[str], into: ReliabilityMonitor) -> ReliabilityMonitor:
+    """Load the estimators saved beside the SB3 zip ``model_path`` into ``into`` (hashes verified).
+
+    :raises CheckpointError: if the file is damaged, or was saved for a policy whose weights
+        differ from ``into.policy``'s.
+    """
+    loaded = load_checkpoint(monitor_path(model_path), into=into, bind=binding(into.policy))
+    assert isinstance(loaded, ReliabilityMonitor)
+    return loaded
+
+
+def monitor_settings(model_path: str | os.PathLike[str], policy: nn.Module) -> dict[str, Any]:
+    """``make_monitor`` keyword arguments from the sidecar of ``model_path``, checked against ``policy``.
+
+    :raises CheckpointError: if the sidecar is damaged, belongs to another policy, or its
+        manifest cannot configure a monitor.
+    """
+    side = monitor_path(model_path)
+    manifest = read_manifest(side)
+    bound = binding(policy)
+    if manifest.get("bound") != bound:
+        raise CheckpointError(
+            f"{side} was not saved with {zip_path_of(model_path)}: it belongs to a policy with other weights "
+            f"(recorded {manifest.get('bound')}, this agent {bound}); save both again with ReliableModel.save"
+        )
+    try:
+        config = manifest["config"]
+        return {
+            "rnd": bool(config["rnd"]),
+            "estimator_kwargs": _kwargs(config["reliability"]),
+            "rnd_kwargs": _kwargs(config["rnd"]) if config["rnd"] else None,
+            "seed": int(config["seed"]),
+        }
+    except (KeyError, TypeError, ValueError, AttributeError, StopIteration) as exc:
+        raise CheckpointError(f"{side}: its manifest cannot configure a monitor ({type(exc).__name__}: {exc})") from exc
+
+
+def _kwargs(per_tap: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    first = dict(next(iter(per_tap.values())))
+    return {k: v for k, v in first.items() if k not in ("in_features", "seed", "custom_network")}
