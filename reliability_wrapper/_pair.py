@@ -115,7 +115,11 @@ def guarded_step(est: PairEstimator, terms: dict[str, torch.Tensor]) -> dict[str
             f"{what}: non-finite gradients on this batch (loss {values['loss']}); "
             f"update refused, weights and optimiser state unchanged; {hint}"
         )
-    est.optimizer.step()
+    try:
+        est.optimizer.step()
+    except RuntimeError as exc:  # e.g. a step size that overflows the parameters' dtype
+        snap.restore()
+        raise ReliabilityUpdateError(f"{what}: the optimiser step failed ({exc}); update refused, weights and optimiser state unchanged; {hint}") from exc
     state = [v for p in snap.params for v in est.optimizer.state.get(p, {}).values() if isinstance(v, torch.Tensor)]
     if not _finite([*snap.params, *state]):
         snap.restore()
