@@ -178,11 +178,19 @@ class ReliabilityMonitor(nn.Module):
             )
         if train and obs.shape[0] == 0:
             raise ReliabilityInputError(f"{name}: an update needs a non-empty batch, got shape {tuple(obs.shape)}")
+        if not all_finite(obs):
+            rows = obs.reshape(-1, *self.obs_shape).flatten(1) if obs.numel() else obs.reshape(0, 1)
+            bad = int((~torch.isfinite(rows).all(1)).sum())
+            raise ReliabilityInputError(f"{name}: {bad} of {len(rows)} rows contain NaN or inf; scores are undefined there")
         return obs
 
     def _to_policy(self, obs: torch.Tensor) -> torch.Tensor:
+        """``obs`` on the policy's device, floating values cast to its floating dtype."""
         p = next(self.policy.parameters(), None)
-        return obs.to(p.device) if p is not None and isinstance(obs, torch.Tensor) else obs
+        if p is None or not isinstance(obs, torch.Tensor):
+            return obs
+        dtype = p.dtype if obs.is_floating_point() and p.is_floating_point() else obs.dtype
+        return obs.to(device=p.device, dtype=dtype)
 
     def _run(self, obs: Any) -> tuple[Any, dict[str, torch.Tensor]]:
         if isinstance(obs, torch.Tensor) and obs.is_floating_point() and not all_finite(obs):
