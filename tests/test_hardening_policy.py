@@ -51,7 +51,7 @@ def test_dropped_monitors_leave_no_hook_behind():
     with torch.no_grad():
         expected = policy(X)
     for _ in range(200):
-        mon = _monitor(policy)
+        mon = ReliabilityMonitor(policy, SAMPLER, {"input": input_of(policy), "features": policy[2]}, rnd=False)
         mon.score(X)
     del mon
     gc.collect()
