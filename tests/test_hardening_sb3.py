@@ -98,20 +98,20 @@ def test_predict_has_sb3s_signature_and_defaults():
 def test_default_predict_returns_the_unwrapped_agents_action_from_the_same_random_state(name):
     model = build(name)
     if name == "DQN":
-        model.exploration_rate = 0.5
+        model.exploration_rate = 1.0  # SB3's default predict acts at random; deterministic=True would not
     r = wrap(model)
     obs = observations(model)
     actions = []
     for call in (model.predict, r.predict):
         torch.manual_seed(3)
         np.random.seed(3)
+        model.action_space.seed(3)  # DQN's random actions come from the action space's generator
         actions.append(call(obs)[0])
     assert np.array_equal(actions[0], actions[1])
     torch.manual_seed(3)
     np.random.seed(3)
     deterministic = model.predict(obs, deterministic=True)[0]
-    if name != "DQN":  # a stochastic policy's draws differ from its mode somewhere in 64 states
-        assert not np.array_equal(actions[0], deterministic)
+    assert not np.array_equal(actions[0], deterministic)  # random draws differ from the mode somewhere in 64 states
 
 
 def _normalized_env(seed: int = 0) -> VecNormalize:
