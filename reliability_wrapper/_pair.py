@@ -31,11 +31,12 @@ _UNDO: contextvars.ContextVar[list[_Snapshot] | None] = contextvars.ContextVar("
 
 
 def _finite(tensors: list[torch.Tensor]) -> bool:
-    """Whether every value of every tensor is finite (one max-abs reduction each, one sync)."""
-    tensors = [t for t in tensors if t.is_floating_point() and t.numel()]
+    """Whether every value of every tensor is finite: one fused max-abs over the list, one sync."""
+    tensors = [t.detach() for t in tensors if t.is_floating_point() and t.numel()]
     if not tensors:
         return True
-    return bool(torch.stack([t.detach().abs().amax().float() for t in tensors]).isfinite().all())
+    with torch.no_grad():
+        return bool(torch.stack(torch._foreach_norm(tensors, math.inf)).isfinite().all())
 
 
 class _Snapshot:
@@ -109,24 +110,19 @@ def guarded_step(est: PairEstimator, terms: dict[str, torch.Tensor]) -> dict[str
     snap = _Snapshot(est)
     est.optimizer.zero_grad(set_to_none=True)
     terms["loss"].backward()
-    if not _finite([p.grad for p in snap.params if p.grad is not None]):
-        snap.restore()
-        raise ReliabilityUpdateError(
-            f"{what}: non-finite gradients on this batch (loss {values['loss']}); "
-            f"update refused, weights and optimiser state unchanged; {hint}"
-        )
     try:
         est.optimizer.step()
     except RuntimeError as exc:  # e.g. a step size that overflows the parameters' dtype
         snap.restore()
         raise ReliabilityUpdateError(f"{what}: the optimiser step failed ({exc}); update refused, weights and optimiser state unchanged; {hint}") from exc
-    state = [v for p in snap.params for v in est.optimizer.state.get(p, {}).values() if isinstance(v, torch.Tensor)]
+    # One check after the step covers non-finite gradients too (they make the step non-finite);
+    # the first moment stays finite whenever gradients, weights and second moments are.
+    state = [st["exp_avg_sq"] for p in snap.params if "exp_avg_sq" in (st := est.optimizer.state.get(p, {}))]
     if not _finite([*snap.params, *state]):
+        grads_ok = _finite([p.grad for p in snap.params if p.grad is not None])
         snap.restore()
-        raise ReliabilityUpdateError(
-            f"{what}: the optimiser step would make weights or Adam moments non-finite; "
-            f"update refused, weights and optimiser state unchanged; {hint}"
-        )
+        cause = "the optimiser step would make weights or Adam moments non-finite" if grads_ok else "non-finite gradients on this batch"
+        raise ReliabilityUpdateError(f"{what}: {cause} (loss {values['loss']}); update refused, weights and optimiser state unchanged; {hint}")
     est.updates_ += 1
     undo = _UNDO.get()
     if undo is not None:
