@@ -77,8 +77,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     rng = np.random.default_rng(args.seed)
     kicked = ordinary_obs.copy()
     kicked[:, [1, 3]] += args.kick * rng.choice([-1.0, 1.0], size=(len(kicked), 2)).astype(np.float32)
-    rel_ordinary = reliable.predict(ordinary_obs)[2]["reliability"]["both"]
-    rel_kicked = reliable.predict(kicked)[2]["reliability"]["both"]
+    rel_ordinary = reliable.predict(ordinary_obs, deterministic=True)[2]["reliability"]["both"]
+    rel_kicked = reliable.predict(kicked, deterministic=True)[2]["reliability"]["both"]
 
     # Start episodes from states kicked by a random amount: does the start reliability tell which survive?
     picks = ordinary_obs[rng.choice(len(ordinary_obs), size=min(40, len(ordinary_obs)), replace=False)]
@@ -89,7 +89,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     for i, state in enumerate(starts):
         env.reset(seed=args.seed + 2000 + i)
         env.unwrapped.state = state.astype(np.float64)
-        start_rel.append(float(reliable.predict(state)[2]["reliability"]["both"]))
+        start_rel.append(float(reliable.predict(state, deterministic=True)[2]["reliability"]["both"]))
         survived.append(play(reliable, env, state)[1])
     result = {
         "timesteps": args.timesteps,
