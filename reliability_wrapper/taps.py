@@ -8,6 +8,7 @@ own training passes and target-network passes run through it untouched.
 from __future__ import annotations
 
 import contextlib
+import copy
 import weakref
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
@@ -87,6 +88,15 @@ class Tap:
         # The module holds the hook, the hook only a weak reference to this tap: when the
         # tap (its monitor) is garbage-collected without detach(), the hook goes with it.
         self._finalizer = weakref.finalize(self, self._handle.remove)
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> Tap:
+        """A copy on the copied module (a copied monitor watches its copied policy), attached if this one is."""
+        new = Tap(self.name, copy.deepcopy(self.spec, memo))
+        memo[id(self)] = new
+        new.calls, new.captures = self.calls, self.captures
+        if self._handle is not None:
+            new.attach()
+        return new
 
     def detach(self) -> None:
         if self._handle is not None:

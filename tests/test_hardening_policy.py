@@ -106,3 +106,19 @@ def test_a_watched_policy_pickles_without_its_hooks():
         assert torch.equal(loaded(X), policy(X))
     assert _hooks(loaded) == 0 and _hooks(policy) == 2
     mon.detach()
+
+
+def test_a_deep_copied_monitor_watches_its_copied_policy_independently():
+    policy = _policy().eval()
+    mon = _monitor(policy)
+    mon.update(X)
+    twin = copy.deepcopy(mon)
+    assert twin.policy is not policy
+    a, b = mon.score(X), twin.score(X)
+    assert _hooks(twin.policy) == 2 and _hooks(policy) == 2  # the copied inert hooks removed themselves
+    for key in a.flat():
+        assert torch.equal(a.flat()[key], b.flat()[key]), key
+    twin.detach()
+    assert _hooks(policy) == 2 and torch.equal(mon.score(X).reliability["both"], a.reliability["both"])
+    twin.policy(X)
+    assert _hooks(twin.policy) == 0
