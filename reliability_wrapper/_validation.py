@@ -13,6 +13,12 @@ Rules (documented once, applied everywhere):
 - The tensor must already be on the estimator's device; nothing is moved
   silently.
 - numpy arrays and Python sequences are converted with ``torch.as_tensor``.
+
+Hyper-parameters (:func:`check_estimator_config`, called by both estimators before any
+network is built): ``lr > 0``, ``lam >= 0``, ``p > 0`` and ``forget_weight >= 0``, each a
+finite real number (NaN fails every comparison, so finiteness is tested first); layer
+widths are positive ints, and ``hidden`` a sequence of them (a string such as ``"16"``
+is refused, ``8.7`` is not rounded).
 """
 
 from __future__ import annotations

@@ -185,6 +185,7 @@ class ReliabilityEstimator(PairEstimator):
         """Take one Adam step on :meth:`loss`; the reference never changes.
 
         :return: the loss terms as floats.
+        :raises ReliabilityUpdateError: if the step would leave weights non-finite (nothing changes).
         """
         return self._step(self.loss(trained, irrelevant))
 

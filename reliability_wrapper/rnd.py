@@ -102,5 +102,6 @@ class RNDEstimator(PairEstimator):
         """Take one Adam step on the predictor; the target never changes.
 
         :return: the loss as a float.
+        :raises ReliabilityUpdateError: if the step would leave weights non-finite (nothing changes).
         """
         return self._step(self.loss(trained))

@@ -177,6 +177,9 @@ class ReliabilityCallback(BaseCallback):
     (off-policy) or the current rollout buffer (on-policy). Indices come from a dedicated
     ``numpy.random.Generator`` seeded from the monitor's seed, so the agent's learning is
     unchanged. Logs ``<term>/reliability/<tap>`` and ``loss/rnd/<tap>`` (:mod:`reliability_wrapper.keys`) through SB3's logger.
+    Observations are taken as the agent sees them (normalised under ``VecNormalize``). An
+    update the estimators refuse (:class:`~reliability_wrapper.ReliabilityUpdateError`)
+    propagates and stops ``learn()``, with the agent and the estimators intact.
 
     :param monitor: the monitor built on this agent (see :func:`make_monitor`).
     :param train_freq: calls of ``_on_step`` (vector-env steps) between updates. The default 64
