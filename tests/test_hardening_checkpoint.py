@@ -153,11 +153,11 @@ def test_header_fuzz_every_flip_or_edit_loads_identically_or_raises_checkpoint_e
     manifest0, tensors = _contents(path)
     fuzzed = tmp_path / "fuzz.safetensors"
     outcomes = {"loaded": 0, "refused": 0}
+    into = ReliabilityEstimator(4, hidden=(8, 8), seed=9)
 
-    def check() -> None:
-        into = ReliabilityEstimator(4, hidden=(8, 8), seed=9)
+    def check(i: int) -> None:
         before = _full_state(into)
-        for target in (None, into):
+        for target in (None, into)[i % 2 :]:  # every other case also through the rebuild from the manifest
             try:
                 loaded = load_checkpoint(fuzzed, into=target)
             except CheckpointError:
@@ -168,12 +168,12 @@ def test_header_fuzz_every_flip_or_edit_loads_identically_or_raises_checkpoint_e
             outcomes["loaded"] += 1
             assert _identical(expected, _full_state(loaded)), "loaded, but not bit-identically"
 
-    for _ in range(300):
+    for i in range(300):
         data = bytearray(good)
         pos = rng.randrange(header_len)
         data[pos] ^= 1 << rng.randrange(8)
         fuzzed.write_bytes(bytes(data))
-        check()
+        check(i)
 
     values = [None, -1, 0, 3.5, 1e308, "", "x", "16", [], [8.7], {}, {"a": 1}, True]
     for i in range(200):
@@ -184,9 +184,9 @@ def test_header_fuzz_every_flip_or_edit_loads_identically_or_raises_checkpoint_e
             holder.pop(key)
         else:
             holder[key] = rng.choice(values)
-        _write(fuzzed, manifest, tensors, rehash=i % 2 == 1)
-        check()
-    assert outcomes["refused"] > 500  # nearly every flip and every stale-hash edit is refused
+        _write(fuzzed, manifest, tensors, rehash=i % 4 >= 2)
+        check(i)
+    assert outcomes["refused"] > 600  # nearly every flip and every stale-hash edit is refused
 
 
 def test_reference_replaced_with_hashes_recomputed_is_refused(tmp_path):
