@@ -89,6 +89,17 @@ class Tap:
         # tap (its monitor) is garbage-collected without detach(), the hook goes with it.
         self._finalizer = weakref.finalize(self, self._handle.remove)
 
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        state.pop("_finalizer", None)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        """Unpickled with its module: the hook is live again, and goes when this tap does."""
+        self.__dict__.update(state)
+        if self._handle is not None:
+            self._finalizer = weakref.finalize(self, self._handle.remove)
+
     def __deepcopy__(self, memo: dict[int, Any]) -> Tap:
         """A copy on the copied module (a copied monitor watches its copied policy), attached if this one is."""
         new = Tap(self.name, copy.deepcopy(self.spec, memo))
@@ -140,9 +151,10 @@ class _Hook:
     """The callable registered on the module: forwards to its tap while the tap lives.
 
     It holds the tap weakly, so a dropped monitor's hooks cannot keep it alive, and it is
-    inert (does nothing) once the tap is gone or detached. ``copy.deepcopy`` or pickling of
-    the watched policy gives an inert hook that removes itself on its first call: a copy
-    never carries a live tap of the original.
+    inert (does nothing) once the tap is gone or detached. ``copy.deepcopy`` of the watched
+    policy gives an inert hook that removes itself on its first call, and a policy pickled
+    alone loses its hooks when unpickled: a copy never carries a live tap of the original.
+    (A deep-copied or pickled *monitor* watches its copied policy: see :meth:`Tap.__deepcopy__`.)
     """
 
     __slots__ = ("__weakref__", "tap")
@@ -164,7 +176,11 @@ class _Hook:
         return _Hook(None)
 
     def __reduce__(self) -> tuple[Any, ...]:
-        return (_Hook, (None,))
+        # Pickled with its tap (as a bound method would be): live again if the tap is unpickled
+        # into something that keeps it (a pickled monitor); otherwise the tap is collected and
+        # the hook removed, so a policy pickled alone carries no live hook.
+        tap = self.tap() if self.tap is not None else None
+        return (_Hook, (tap if tap is not None and tap._handle is not None else None,))
 
 
 def _remove_hook(module: nn.Module, hook: _Hook) -> None:

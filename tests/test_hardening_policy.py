@@ -122,3 +122,16 @@ def test_a_deep_copied_monitor_watches_its_copied_policy_independently():
     assert _hooks(policy) == 2 and torch.equal(mon.score(X).reliability["both"], a.reliability["both"])
     twin.policy(X)
     assert _hooks(twin.policy) == 0
+
+
+def test_a_pickled_monitor_still_scores_and_a_pickled_policy_alone_has_no_hook():
+    policy = _policy().eval()
+    mon = _monitor(policy)
+    mon.update(X)
+    buf = io.BytesIO()
+    torch.save(mon, buf)
+    buf.seek(0)
+    twin = torch.load(buf, weights_only=False)
+    assert torch.equal(twin.score(X).reliability["both"], mon.score(X).reliability["both"])
+    twin.detach()
+    assert _hooks(twin.policy) == 0 and _hooks(policy) == 2
