@@ -9,13 +9,13 @@ untrained agent for the "before training" maps.
 
 from __future__ import annotations
 
-import argparse
+import sys
 import copy
 import dataclasses
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
@@ -24,6 +24,7 @@ from reliability_wrapper import ReliabilityMonitor
 from reliability_wrapper.pointmass import grid_starts, ring_starts
 from reliability_wrapper.pointmass import RolloutResult, rollout
 
+C = TypeVar("C")
 SamplerFn = Callable[[int, torch.Generator], torch.Tensor]
 
 
@@ -300,28 +301,21 @@ def train_torchrl(cfg: AgentConfig, seed: int, quadrant: int | None, samplers: d
 TRAINERS: dict[str, Callable[..., TrainedAgent]] = {"sb3": train_sb3, "torchrl": train_torchrl}
 
 
-def add_dataclass_flags(parser: argparse.ArgumentParser, cls: type, docs: dict[str, str] | None = None) -> None:
-    """One ``--flag`` per dataclass field, defaulting to absent (so a caller sees what was given)."""
-    for f in dataclasses.fields(cls):
-        help_text = f"{(docs or {}).get(f.name, '')} (default: {f.default})"
-        flag, kw = "--" + f.name.replace("_", "-"), {"default": argparse.SUPPRESS, "help": help_text}
-        if f.type in ("bool", bool):
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, **kw)
-        elif "tuple" in str(f.type):
-            parser.add_argument(flag, type=lambda s: tuple(x for x in s.split(",") if x), **kw)
-        else:
-            parser.add_argument(flag, type=type(f.default), **kw)
+def cli(cls: type[C], argv: Sequence[str] | None = None, description: str | None = None) -> C:
+    """The one config-to-CLI path of every benchmark: a dataclass parsed by tyro.
 
+    Every field is a ``--flag`` (its docstring is the help); ``--quick`` first switches to the
+    class's ``quick_budget()`` (when it has one) and explicitly given flags still win.
 
-def field_docs(*classes: type) -> dict[str, str]:
-    """The docstring under each dataclass field, for ``--help``."""
-    import ast
-    import inspect
+    :param cls: the config dataclass.
+    :param argv: arguments; ``None`` means ``sys.argv[1:]``.
+    :param description: the ``--help`` text; default the class docstring.
+    :return: the parsed config.
+    """
+    import tyro
 
-    docs: dict[str, str] = {}
-    for cls in classes:
-        body = ast.parse(inspect.getsource(cls)).body[0].body
-        for a, b in zip(body, body[1:]):
-            if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant):
-                docs[a.target.id] = str(b.value.value)
-    return docs
+    args = list(sys.argv[1:] if argv is None else argv)
+    default = cls()
+    if "--quick" in args and hasattr(default, "quick_budget"):
+        default = dataclasses.replace(default, quick=True).quick_budget()
+    return tyro.cli(cls, args=args, default=default, description=description)

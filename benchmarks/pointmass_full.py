@@ -15,7 +15,6 @@ figures and one MLflow parent run with a child run per model and switching rule.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import resource
@@ -35,7 +34,7 @@ from reliability_wrapper.integrations.mlflow import DEFAULT_TRACKING_URI, RunLog
 from reliability_wrapper.metrics import auroc, goal_ratio_by_bin, spearman
 from reliability_wrapper.pointmass import inside_arena, on_ring, outside_arena
 
-from common import TRAINERS, AgentConfig, add_dataclass_flags, field_docs, q_values, scored_policy
+from common import TRAINERS, AgentConfig, cli, q_values, scored_policy
 
 TAPS = ("input", "features", "both")
 RULES = ("reliability", "rnd", "max_q", "random")
@@ -349,15 +348,9 @@ def log_to_mlflow(logger: RunLogger, cfg: Config, seeds: dict[int, SeedResult], 
 
 def parse_args(argv: list[str] | None = None) -> Config:
     """Flags from the dataclass fields; ``--quick`` sets small budgets, explicit flags still win."""
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    add_dataclass_flags(parser, Config, FIELD_DOCS)
-    given = vars(parser.parse_args(argv))
-    cfg = Config(quick=given.get("quick", False))
-    cfg = cfg.quick_budget() if cfg.quick else cfg
-    cfg = dataclasses.replace(cfg, **given)
-    cfg.net_arch = tuple(int(x) for x in cfg.net_arch)
+    cfg = cli(Config, argv, description=__doc__.split("\n\n")[0])
     if cfg.framework not in TRAINERS:
-        parser.error(f"--framework must be one of {sorted(TRAINERS)}, got {cfg.framework!r}")
+        raise SystemExit(f"--framework must be one of {sorted(TRAINERS)}, got {cfg.framework!r}")
     for name in cfg.samplers:
         make_sampler(name)
     return cfg
@@ -404,8 +397,6 @@ def _json_default(o: Any) -> Any:
         return str(o)
     raise TypeError(type(o).__name__)
 
-
-FIELD_DOCS = field_docs(AgentConfig, Config)
 
 if __name__ == "__main__":
     main()

@@ -22,7 +22,6 @@ Sign: reliability higher = more trustworthy, in [0, 1]; RND uncertainty higher =
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import hashlib
 import json
@@ -40,7 +39,7 @@ from reliability_wrapper.integrations.mlflow import DEFAULT_TRACKING_URI, RunLog
 from reliability_wrapper.metrics import auroc
 from reliability_wrapper.pointmass import inside_arena, on_ring, outside_arena
 
-from common import AgentConfig, add_dataclass_flags, train_sb3
+from common import AgentConfig, cli, train_sb3
 
 TAPS = ("input", "features", "both")
 KINDS = ("reliability", "rnd")
@@ -408,21 +407,16 @@ def report(study: dict[str, dict[str, dict[str, float]]], n_seeds: int) -> str:
 # -- entry point --------------------------------------------------------------------------
 def parse_args(argv: list[str] | None = None) -> Config:
     """Flags from the dataclass fields; ``--quick`` sets small budgets, explicit flags still win."""
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    add_dataclass_flags(parser, Config)
-    given = vars(parser.parse_args(argv))
-    cfg = Config(quick=given.get("quick", False))
-    cfg = dataclasses.replace(cfg.quick_budget() if cfg.quick else cfg, **given)
-    cfg.net_arch = tuple(int(x) for x in cfg.net_arch)
+    cfg = cli(Config, argv, description=__doc__.split("\n\n")[0])
     if cfg.settings == ("all",):
         cfg.settings = tuple(STUDY)
     unknown = [s for s in cfg.settings if s not in STUDY]
     if unknown or not cfg.settings:
-        parser.error(f"--settings must name keys of STUDY ({', '.join(STUDY)}), got {', '.join(unknown) or 'none'}")
+        raise SystemExit(f"--settings must name keys of STUDY ({', '.join(STUDY)}), got {', '.join(unknown) or 'none'}")
     if cfg.seeds < 2:
-        parser.error(f"--seeds must be >= 2 (the seed transfer pairs seed s with s+1), got {cfg.seeds}")
+        raise SystemExit(f"--seeds must be >= 2 (the seed transfer pairs seed s with s+1), got {cfg.seeds}")
     if not 0.5 < cfg.accept < 1.0:
-        parser.error(f"--accept must be in (0.5, 1), got {cfg.accept}")
+        raise SystemExit(f"--accept must be in (0.5, 1), got {cfg.accept}")
     return cfg
 
 

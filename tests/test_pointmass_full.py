@@ -92,7 +92,7 @@ def test_bad_flags_are_named(tmp_path):
     with pytest.raises(SystemExit):
         pointmass_full.parse_args(["--framework", "jax"])
     with pytest.raises(ValueError, match="unknown sampler 'noise'"):
-        pointmass_full.parse_args(["--samplers", "consistent,noise"])
+        pointmass_full.parse_args(["--samplers", "consistent", "noise"])
     with pytest.raises(TrackingUnavailableError, match="plain file store"):
         pointmass_full.main(["--quick", "--tracking-uri", f"file://{tmp_path}", "--out", str(tmp_path / "o")])
 

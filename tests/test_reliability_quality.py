@@ -20,7 +20,7 @@ def quick_run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("reliability_quality")
     uri = f"sqlite:///{tmp / 'mlflow.db'}"
     argv = ["--quick", "--cache", str(tmp / "cache"), "--out", str(tmp / "out"), "--tracking-uri", uri,
-            "--experiment", "test_quality", "--settings", ",".join(SETTINGS)]
+            "--experiment", "test_quality", "--settings", *SETTINGS]
     return tmp, uri, argv, rq.main(argv)
 
 
@@ -114,9 +114,8 @@ def test_costs_and_bad_flags():
     assert rq.estimator_macs(rq.STUDY["base"]) == pytest.approx((2 * (20 * 16 + 16 * 4) + 2 * (64 * 16 + 16 * 4)) / rq.POLICY_MACS)
     assert rq.parse_args(["--settings", "all"]).settings == tuple(rq.STUDY)
     assert rq.parse_args([]).settings == rq.DEFAULT_SETTINGS and not set(rq.EXTRAS) & set(rq.DEFAULT_SETTINGS)
-    assert all("," not in name for name in rq.STUDY)  # --settings splits on commas
     with pytest.raises(SystemExit):
-        rq.parse_args(["--settings", "base,nonsense"])
+        rq.parse_args(["--settings", "base", "nonsense"])
     with pytest.raises(SystemExit):
         rq.parse_args(["--seeds", "1"])
     with pytest.raises(ValueError, match="unknown sampler 'noise'"):
