@@ -1,4 +1,5 @@
-"""DQN agents on the point-mass task with their reliability monitors, for the benchmarks.
+"""What the benchmarks share: the config-to-CLI path, independent jobs on worker processes, and
+DQN agents on the point-mass task with their reliability monitors.
 
 One function per framework builds the same experiment: a DQN with the paper's
 hyper-parameters (Table 1: batch 1024, learning rate 1e-3, soft target update 0.01,
@@ -9,9 +10,10 @@ untrained agent for the "before training" maps.
 
 from __future__ import annotations
 
-import sys
 import copy
 import dataclasses
+import os
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -21,10 +23,10 @@ import numpy as np
 import torch
 
 from reliability_wrapper import ReliabilityMonitor
-from reliability_wrapper.pointmass import grid_starts, ring_starts
-from reliability_wrapper.pointmass import RolloutResult, rollout
+from reliability_wrapper.pointmass import RolloutResult, grid_starts, ring_starts, rollout
 
 C = TypeVar("C")
+R = TypeVar("R")
 SamplerFn = Callable[[int, torch.Generator], torch.Tensor]
 
 
@@ -319,3 +321,31 @@ def cli(cls: type[C], argv: Sequence[str] | None = None, description: str | None
     if "--quick" in args and hasattr(default, "quick_budget"):
         default = dataclasses.replace(default, quick=True).quick_budget()
     return tyro.cli(cls, args=args, default=default, description=description)
+
+
+def run_jobs(fn: Callable[..., R], jobs: Sequence[tuple], workers: int = 1) -> list[R]:
+    """Run independent jobs ``fn(*job)`` serially (``workers=1``) or in worker processes; results in job order.
+
+    Each worker is a fresh process (``spawn``) with one torch thread, so a job's result
+    depends only on its arguments: the same seeds give the same numbers serially or in parallel.
+
+    :param fn: a module-level function (picklable).
+    :param jobs: one argument tuple per job.
+    :param workers: processes to use; ``0`` means the machine's cores.
+    :return: ``[fn(*job) for job in jobs]``.
+    """
+    workers = (os.cpu_count() or 1) if workers == 0 else workers
+    if workers < 1:
+        raise ValueError(f"workers must be >= 0, got {workers}")
+    if workers == 1 or len(jobs) <= 1:
+        return [fn(*job) for job in jobs]
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp.get_context("spawn"), initializer=_one_thread) as pool:
+        futures = [pool.submit(fn, *job) for job in jobs]
+        return [f.result() for f in futures]
+
+
+def _one_thread() -> None:
+    torch.set_num_threads(1)
