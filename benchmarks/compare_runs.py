@@ -10,8 +10,10 @@ and from the grid, and the goal ratio per bin of start reliability.
 
 from __future__ import annotations
 
-import argparse
 import math
+from dataclasses import dataclass
+
+from common import cli
 
 COLUMNS = {
     "reliability AUROC": "reliability/auroc_inside_vs_outside",
@@ -55,11 +57,18 @@ def markdown(rows: list[dict[str, object]]) -> str:
     return "\n".join(out) + "\n"
 
 
+@dataclass
+class Config:
+    """Which runs to compare."""
+
+    tracking_uri: str = "sqlite:///mlflow.db"
+    """MLflow tracking URI of the benchmark's store"""
+    experiment: str = "pointmass_full"
+    """MLflow experiment name"""
+
+
 def main(argv: list[str] | None = None) -> str:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--tracking-uri", default="sqlite:///mlflow.db")
-    p.add_argument("--experiment", default="pointmass_full")
-    args = p.parse_args(argv)
+    args = cli(Config, argv, description=__doc__.split("\n\n")[0])
     text = markdown(table(args.tracking_uri, args.experiment))
     print(text)
     return text

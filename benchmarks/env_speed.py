@@ -12,12 +12,14 @@ load hits both alike.
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import time
 from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
+
+from common import cli
 
 from reliability_wrapper.pointmass import N_ACTIONS, PointMassGoalEnv, PointMassVecEnv
 
@@ -34,6 +36,11 @@ class Config:
     """alternating timing rounds per implementation"""
     seed: int = 0
     """seed of the actions and of the envs"""
+    quick: bool = False
+    """3 rounds of 200 steps"""
+
+    def quick_budget(self) -> Config:
+        return dataclasses.replace(self, steps=200, rounds=3)
 
 
 def steps_per_second(env: gym.vector.VectorEnv, actions: np.ndarray, seed: int) -> float:
@@ -78,13 +85,4 @@ def main(cfg: Config) -> dict[str, float]:
 
 
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--num-envs", type=int, default=Config.num_envs)
-    parser.add_argument("--steps", type=int, default=None, help="vector steps per round")
-    parser.add_argument("--rounds", type=int, default=None)
-    parser.add_argument("--seed", type=int, default=Config.seed)
-    parser.add_argument("--quick", action="store_true", help="3 rounds of 200 steps")
-    args = parser.parse_args()
-    steps = args.steps if args.steps is not None else (200 if args.quick else Config.steps)
-    rounds = args.rounds if args.rounds is not None else (3 if args.quick else Config.rounds)
-    main(Config(num_envs=args.num_envs, steps=steps, rounds=rounds, seed=args.seed))
+    main(cli(Config, description=__doc__.splitlines()[0]))
