@@ -16,6 +16,7 @@ from torch import nn
 
 from ._pair import PairEstimator, check_common
 from .networks import DEFAULT_HIDDEN, DEFAULT_OUT, mlp, resolve_seed, seeded
+from .standardizer import RunningStandardizer
 
 
 class _AbsOneSidedGrad(torch.autograd.Function):
@@ -88,6 +89,14 @@ class ReliabilityEstimator(PairEstimator):
     :param lr: Adam learning rate (paper: 1e-3).
     :param forget_weight: weight of the forget loss (Eq. 16) relative to Eq. 15; 1.0 is the paper.
     :param activation: hidden activation of the default MLP.
+    :param later_bias: whether the default MLP's layers after the first have biases.
+    :param standardize: feed both networks ``(x - mean) / std`` with running statistics of the
+        trained states (:class:`~reliability_wrapper.standardizer.RunningStandardizer`, kept
+        in ``state_dict`` and checkpoints); a user ``network`` reads the standardised rows too.
+    :param far_decay: multiply the score by the far-state factor of that decay rate, which
+        vanishes far from the trained states by construction (needs ``standardize``);
+        ``None`` turns it off.
+    :param stats_momentum: update rate of the running statistics once warmed up.
     :param seed: seed of the default MLP's initialisation; ``None`` draws one from torch's
         global generator. Construction never changes torch's global random stream otherwise.
     """
@@ -106,6 +115,10 @@ class ReliabilityEstimator(PairEstimator):
         lr: float = 1e-3,
         forget_weight: float = 1.0,
         activation: str = "softsign",
+        later_bias: bool = True,
+        standardize: bool = True,
+        far_decay: float | None = 2.0,
+        stats_momentum: float = 0.01,
         seed: int | None = None,
     ) -> None:
         super().__init__()
@@ -116,15 +129,21 @@ class ReliabilityEstimator(PairEstimator):
             raise ValueError(f"p must be > 0, got {p}")
         if forget_weight < 0:
             raise ValueError(f"forget_weight must be >= 0, got {forget_weight}")
+        if far_decay is not None and not standardize:
+            raise ValueError("far_decay needs standardize=True (the factor is computed from the z-scores)")
         self.seed = resolve_seed(seed)
         custom = network is not None
         if network is None:
-            network = seeded(self.seed, lambda: mlp(in_features, hidden, out_features, activation))
+            network = seeded(self.seed, lambda: mlp(in_features, hidden, out_features, activation, later_bias=later_bias))
         elif not isinstance(network, nn.Module):
             raise TypeError(f"network must be an nn.Module, got {type(network).__name__}")
         self.reference = copy.deepcopy(network)
         self.evaluator = copy.deepcopy(network)
         self.reference.requires_grad_(False)
+        self.standardizer = (
+            RunningStandardizer(in_features, momentum=stats_momentum, decay=far_decay or 1.0) if standardize else None
+        )
+        self.far_decay = None if far_decay is None else float(far_decay)
         self._finish(in_features, lr)
         self.config: dict[str, Any] = {
             "in_features": in_features,
@@ -135,14 +154,46 @@ class ReliabilityEstimator(PairEstimator):
             "lr": float(lr),
             "forget_weight": float(forget_weight),
             "activation": activation,
+            "later_bias": bool(later_bias),
+            "standardize": bool(standardize),
+            "far_decay": self.far_decay,
+            "stats_momentum": float(stats_momentum),
             "seed": self.seed,
             "custom_network": type(network).__name__ if custom else None,
         }
 
     # -- scoring ---------------------------------------------------------------
+    def prepare(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """What both networks read, and the far-state factor per row.
+
+        :param x: validated ``(batch, in_features)`` rows.
+        :return: ``(z, factor)``: the standardised rows (``x`` itself without ``standardize``)
+            and the ``(batch,)`` factor in ``[0, 1]`` (``None`` without ``far_decay``).
+        """
+        if self.standardizer is None:
+            return x, None
+        z = self.standardizer(x)
+        return z, (self.standardizer.factor(z) if self.far_decay is not None else None)
+
+    def score(self, x: torch.Tensor, *, train: bool = False) -> torch.Tensor:
+        """``factor(x) * softsign(mean |Ref(z) - Evalu(z)|)`` per row of validated ``x``.
+
+        :param x: validated ``(batch, in_features)`` rows.
+        :param train: use the one-sided sub-gradient at 0 (for the loss).
+        :return: ``(batch,)`` reliabilities in ``[0, 1]``.
+        """
+        z, factor = self.prepare(x)
+        rel = softsign_distance(self.reference(z), self.evaluator(z), train=train)
+        return rel if factor is None else rel * factor
+
+    def observe(self, trained: torch.Tensor) -> None:
+        """Fold validated trained rows into the running statistics (no-op without ``standardize``)."""
+        if self.standardizer is not None:
+            self.standardizer.update(trained)
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Reliability of a validated ``(batch, in_features)`` tensor, differentiable."""
-        return softsign_distance(self.reference(x), self.evaluator(x))
+        return self.score(x)
 
     @torch.no_grad()
     def reliability(self, x: Any) -> torch.Tensor:
@@ -174,8 +225,8 @@ class ReliabilityEstimator(PairEstimator):
         """
         trained = self._check(trained, "trained")
         irrelevant = self._check(irrelevant, "irrelevant")
-        rel_t = softsign_distance(self.reference(trained), self.evaluator(trained), train=True)
-        rel_i = softsign_distance(self.reference(irrelevant), self.evaluator(irrelevant), train=True)
+        rel_t = self.score(trained, train=True)
+        rel_i = self.score(irrelevant, train=True)
         improve = -rel_t.mean()
         forget = rel_i.mean()
         reg = self.regularizer()
@@ -187,10 +238,13 @@ class ReliabilityEstimator(PairEstimator):
         }
 
     def update(self, trained: Any, irrelevant: Any) -> dict[str, float]:
-        """Take one Adam step on :meth:`loss`; the reference never changes.
+        """Fold ``trained`` into the running statistics, then take one Adam step on :meth:`loss`.
+
+        The reference never changes.
 
         :return: the loss terms as floats.
         """
+        self.observe(self._check(trained, "trained"))
         return self._step(self.loss(trained, irrelevant))
 
     def extra_repr(self) -> str:

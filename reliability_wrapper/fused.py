@@ -76,7 +76,7 @@ def mlp_layers(net: nn.Module) -> tuple[list[nn.Linear], nn.Module] | None:
         return None
     mods = list(net)
     linears, acts = mods[0::2], mods[1::2]
-    if not all(type(m) is nn.Linear and m.bias is not None for m in linears):
+    if not all(type(m) is nn.Linear for m in linears):
         return None
     if not all(isinstance(a, _ACTS) and not getattr(a, "inplace", False) for a in acts):
         return None
@@ -94,6 +94,7 @@ class _Pair:
     a: list[nn.Linear]
     b: list[nn.Linear]
     act: nn.Module
+    est: nn.Module  # the estimator (its standardizer and far-state factor, if any)
 
     @property
     def arch(self) -> tuple[Any, ...]:
@@ -104,15 +105,41 @@ def _softsign_(h: torch.Tensor) -> torch.Tensor:
     return h.div_(h.abs().add_(1.0))
 
 
+def _bias(layer: nn.Linear) -> torch.Tensor:
+    return layer.bias.detach() if layer.bias is not None else layer.weight.new_zeros(layer.out_features)
+
+
+def standardizer_of(est: nn.Module) -> nn.Module | None:
+    """The running standardizer of a reliability estimator, if it has one."""
+    return getattr(est, "standardizer", None)
+
+
+def _first_layer(pair: _Pair, net: list[nn.Linear], centre: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """First-layer weight and bias on the tap's centred input ``x - centre``.
+
+    The centre is the tap's reliability standardizer mean: a reliability network reads
+    ``(x - mean) / std``, so its weights are divided by ``std``; any other network reads
+    ``x``, so ``W @ centre`` moves into its bias (centring first keeps the rounding of
+    ``x - mean`` as in the unfused path, even where ``|mean| >> std``).
+    """
+    w, b = net[0].weight.detach(), _bias(net[0])
+    std = standardizer_of(pair.est) if pair.kind == "reliability" else None
+    if std is not None:
+        return w / std.std(), b
+    return w, (b if centre is None else b + w @ centre)
+
+
 class _Group:
     """Pairs of one architecture, evaluated together; weights are detached copies.
 
     :param pairs: the pairs, reliability ones first.
     :param taps: the taps whose concatenated features form the group's input, in order.
     :param widths: feature width per tap.
+    :param centres: tap -> the vector subtracted from its features before the group runs
+        (the tap's reliability standardizer mean); taps without one are read as they are.
     """
 
-    def __init__(self, pairs: list[_Pair], taps: list[str], widths: Mapping[str, int]) -> None:
+    def __init__(self, pairs: list[_Pair], taps: list[str], widths: Mapping[str, int], centres: Mapping[str, torch.Tensor]) -> None:
         self.pairs, self.taps = pairs, taps
         act = pairs[0].act
         self.act = _softsign_ if isinstance(act, nn.Softsign) else act
@@ -126,22 +153,25 @@ class _Group:
         # contiguous, so bias adds and reductions run along long rows and no reshape copies
         w1 = torch.zeros(2 * p * h1, total, dtype=ref.dtype, device=ref.device)
         b1 = torch.empty(2 * p * h1, 1, dtype=ref.dtype, device=ref.device)
+        # far-state factors: (reliability row, input columns, standardizer) per pair that has one
+        self.factors: list[tuple[int, int, int, nn.Module]] = []
         for i, pair in enumerate(pairs):
             lo, hi = offsets[pair.tap], offsets[pair.tap] + widths[pair.tap]
             for j, net in enumerate((pair.a, pair.b)):
                 rows = slice((2 * i + j) * h1, (2 * i + j + 1) * h1)
-                w1[rows, lo:hi] = net[0].weight.detach()
-                b1[rows, 0] = net[0].bias.detach()
+                w1[rows, lo:hi], b1[rows, 0] = _first_layer(pair, net, centres.get(pair.tap))
+            if pair.kind == "reliability" and getattr(pair.est, "far_decay", None) is not None:
+                self.factors.append((i, lo, hi, pair.est.standardizer))
         self.w1, self.b1 = w1, b1
         self.hidden: list[tuple[torch.Tensor, torch.Tensor]] = []
         nets = [n for pair in pairs for n in (pair.a, pair.b)]
         for k in range(1, len(first) - 1):
             w = torch.stack([n[k].weight.detach() for n in nets])  # (2P, h_out, h_in)
-            b = torch.stack([n[k].bias.detach() for n in nets]).unsqueeze(2)  # (2P, h_out, 1)
+            b = torch.stack([_bias(n[k]) for n in nets]).unsqueeze(2)  # (2P, h_out, 1)
             self.hidden.append((w, b))
         # output layers compute the difference: d^T = [-W_a, W_b] @ [h_a; h_b]^T + (bias_b - bias_a)
         self.wl = torch.stack([torch.cat([-pr.a[-1].weight.detach(), pr.b[-1].weight.detach()], 1) for pr in pairs])
-        self.bl = torch.stack([(pr.b[-1].bias - pr.a[-1].bias).detach() for pr in pairs]).unsqueeze(2)
+        self.bl = torch.stack([_bias(pr.b[-1]) - _bias(pr.a[-1]) for pr in pairs]).unsqueeze(2)
         self.n_rel = sum(pr.kind == "reliability" for pr in pairs)
         self.rel_taps = [pr.tap for pr in pairs if pr.kind == "reliability"]
         self.unc_taps = [pr.tap for pr in pairs if pr.kind != "reliability"]
@@ -155,6 +185,8 @@ class _Group:
             # softsign(mean_k |d|) = s / (k + s) with s = sum_k |d|; overflow (NaN) -> 0
             s = (d[: self.n_rel] if self.unc_taps else d).abs().sum(1)
             r = torch.nan_to_num_(s.div_(s + self.out), nan=0.0)
+            for i, lo, hi, std in self.factors:
+                r[i].mul_(std.factor(x[:, lo:hi] / std.std()))  # x is centred already
         if self.unc_taps:
             big = torch.finfo(d.dtype).max
             u = torch.nan_to_num_((d[self.n_rel :] if self.n_rel else d).square().mean(1), nan=big, posinf=big)
@@ -183,7 +215,7 @@ def _pairs_of(reliability: Mapping[str, nn.Module], rnd: Mapping[str, nn.Module]
                 return None
             if [(m.in_features, m.out_features) for m in la[0]] != [(m.in_features, m.out_features) for m in lb[0]]:
                 return None
-            pairs.append(_Pair(kind, tap, la[0], lb[0], la[1]))
+            pairs.append(_Pair(kind, tap, la[0], lb[0], la[1], est))
     return pairs
 
 
@@ -231,6 +263,7 @@ class FusedScorer:
         est0 = self._modules[0]
         self._dtype, self._device = est0.dtype, est0.device
         self._sizes = {t: e.in_features for t, e in (self.reliability or self.rnd).items()}
+        self._centres = {t: std.mean.detach() for t, e in self.reliability.items() if (std := standardizer_of(e)) is not None}
         self._key = key
         self.refreshes += 1
 
@@ -243,7 +276,7 @@ class FusedScorer:
         for prs in by_arch.values():
             prs.sort(key=lambda q: q.kind != "reliability")  # stable: reliability first, taps in order
             taps = [t for t in self.taps if any(q.tap == t for q in prs)]
-            groups.append(_Group(prs, taps, widths))
+            groups.append(_Group(prs, taps, widths, self._centres))
         return groups
 
     def _inputs(self, features: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -256,7 +289,8 @@ class FusedScorer:
             size = self._sizes[t]
             if not (x.dim() == 2 and x.shape[1] == size and x.dtype == dtype and x.device == device):
                 x = as_batch(x, features=size, dtype=dtype, device=device, name=t)
-            out[t] = x
+            centre = self._centres.get(t)
+            out[t] = x if centre is None else x - centre
         return out
 
     @torch.no_grad()
@@ -334,10 +368,13 @@ def fused_update(est: ReliabilityEstimator, trained: Any, irrelevant: Any) -> di
     """
     t = est._check(trained, "trained")
     i = est._check(irrelevant, "irrelevant")
-    x = torch.cat([t, i])
+    est.observe(t)
+    z, factor = est.prepare(torch.cat([t, i]))
     with torch.no_grad():
-        ref = est.reference(x)
-    rel = softsign_distance(ref, est.evaluator(x), train=True)
+        ref = est.reference(z)
+    rel = softsign_distance(ref, est.evaluator(z), train=True)
+    if factor is not None:
+        rel = rel * factor
     n = t.shape[0]
     improve = -rel[:n].mean()
     forget = rel[n:].mean()

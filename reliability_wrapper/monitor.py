@@ -19,7 +19,7 @@ from .estimator import ReliabilityEstimator
 from .keys import BOTH, LOSS, RELIABILITY, RND, flat_key, term_key
 from .fused import FusedScorer, all_finite, fused_update
 from .rnd import RNDEstimator
-from .samplers import as_sampler, draw
+from .samplers import as_sampler, draw, observe
 from .types import SamplerLike
 from .taps import TapSet, TapSpec, input_of
 
@@ -196,6 +196,7 @@ class ReliabilityMonitor(nn.Module):
         obs = torch.as_tensor(obs) if not isinstance(obs, torch.Tensor) else obs
         if obs.dim() == 0 or obs.shape[0] == 0:
             raise ReliabilityInputError(f"update needs a non-empty batch of observations, got shape {tuple(obs.shape)}")
+        observe(self.sampler, obs)  # samplers fitted to the trained observations (ShellSampler)
         if irrelevant is None:
             irrelevant = draw(self.sampler, obs.shape[0], self.generator)
         irrelevant = irrelevant.to(device=obs.device, dtype=obs.dtype) if obs.is_floating_point() else irrelevant

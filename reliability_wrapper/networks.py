@@ -18,16 +18,36 @@ T = TypeVar("T")
 DEFAULT_HIDDEN: tuple[int, ...] = (8, 8)
 DEFAULT_OUT: int = 4
 
+class GaussWave(nn.Module):
+    """``x * exp(-x^2 / 2)`` elementwise: 0 at 0 and decaying to 0 for large ``|x|``.
+
+    Peaks at ``x = +-1`` with value ``+-exp(-1/2)``. Followed by bias-free layers, a
+    network built from it maps every input whose first-layer pre-activations are all
+    large to exactly the same output (0), whatever its weights.
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x * torch.exp(-0.5 * x * x)
+
+
 #: Activations a default MLP may use, by name (names travel in checkpoint manifests).
 ACTIVATIONS: dict[str, type[nn.Module]] = {
     "softsign": nn.Softsign,
     "relu": nn.ReLU,
     "tanh": nn.Tanh,
     "elu": nn.ELU,
+    "gausswave": GaussWave,
 }
 
 
-def mlp(in_features: int, hidden: Sequence[int], out_features: int, activation: str = "softsign") -> nn.Sequential:
+def mlp(
+    in_features: int,
+    hidden: Sequence[int],
+    out_features: int,
+    activation: str = "softsign",
+    *,
+    later_bias: bool = True,
+) -> nn.Sequential:
     """Fully connected network: ``Linear -> activation`` per hidden size, then a linear output.
 
     The paper's estimators use softsign hidden layers and a linear output (Sec. 4.1).
@@ -36,6 +56,7 @@ def mlp(in_features: int, hidden: Sequence[int], out_features: int, activation: 
     :param hidden: hidden layer widths (may be empty: a single linear map).
     :param out_features: output width.
     :param activation: a key of :data:`ACTIVATIONS`.
+    :param later_bias: give every layer after the first a bias (the first always has one).
     :return: the network.
     """
     if activation not in ACTIVATIONS:
@@ -44,9 +65,9 @@ def mlp(in_features: int, hidden: Sequence[int], out_features: int, activation: 
     if any(s <= 0 for s in [*sizes, int(out_features)]):
         raise ValueError(f"layer sizes must be positive, got in={in_features}, hidden={list(hidden)}, out={out_features}")
     layers: list[nn.Module] = []
-    for a, b in zip(sizes[:-1], sizes[1:]):
-        layers += [nn.Linear(a, b), ACTIVATIONS[activation]()]
-    layers.append(nn.Linear(sizes[-1], int(out_features)))
+    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+        layers += [nn.Linear(a, b, bias=later_bias or i == 0), ACTIVATIONS[activation]()]
+    layers.append(nn.Linear(sizes[-1], int(out_features), bias=later_bias or len(sizes) == 1))
     return nn.Sequential(*layers)
 
 

@@ -103,6 +103,95 @@ class GaussianSampler:
         return f"GaussianSampler(shape={tuple(self.mean.shape)}, widen={self.widen})"
 
 
+class ShellSampler:
+    """Irrelevant states around the trained observations at every scale: the default sampler.
+
+    A draw is ``mean + r * std * u`` with ``u`` standard normal per feature (root mean
+    square about 1) and a radius ``r`` log-uniform on ``[min_radius, max_radius]``, so
+    equal shares of the draws land in every octave of distance, from just beyond the
+    trained states (``r = 2``: twice their spread) to ``max_radius`` times it. ``mean``
+    and ``std`` are running statistics of the observations passed to :meth:`observe`
+    (:meth:`ReliabilityMonitor.update` passes every trained batch), so the sampler needs
+    no bounds and works on unbounded spaces and on boxes far wider than the data.
+
+    Before the first :meth:`observe` it draws around the centre of the space's finite
+    bounds (``std`` = half the width), or around 0 with ``std`` 1 where unbounded.
+
+    :param shape: observation shape.
+    :param low: lower bounds before any data (``-inf`` allowed), broadcastable to ``shape``.
+    :param high: upper bounds before any data.
+    :param min_radius: smallest radius, in trained standard deviations (> 0).
+    :param max_radius: largest radius (>= ``min_radius``).
+    :param momentum: update rate of the running statistics once warmed up, in ``(0, 1]``.
+    :param dtype: dtype of the samples.
+    """
+
+    def __init__(
+        self,
+        shape: Sequence[int],
+        low: Any = -np.inf,
+        high: Any = np.inf,
+        *,
+        min_radius: float = 2.0,
+        max_radius: float = 1e4,
+        momentum: float = 0.01,
+        dtype: torch.dtype = torch.float32,
+    ) -> None:
+        if not 0 < min_radius <= max_radius or not np.isfinite(max_radius):
+            raise ValueError(f"need 0 < min_radius <= max_radius < inf, got {min_radius}, {max_radius}")
+        if not 0 < momentum <= 1:
+            raise ValueError(f"momentum must be in (0, 1], got {momentum}")
+        self.shape = tuple(int(d) for d in shape)
+        lo = torch.as_tensor(np.broadcast_to(np.asarray(low, dtype=np.float64), self.shape).copy())
+        hi = torch.as_tensor(np.broadcast_to(np.asarray(high, dtype=np.float64), self.shape).copy())
+        if bool(torch.isnan(lo).any() | torch.isnan(hi).any()) or bool((hi < lo).any()):
+            raise ValueError("low and high must not be NaN, and high must be >= low")
+        bounded = torch.isfinite(lo) & torch.isfinite(hi)
+        self.mean = torch.where(bounded, (lo + hi) / 2, torch.zeros_like(lo)).flatten()
+        half = torch.where(bounded, (hi - lo) / 2, torch.ones_like(lo)).flatten()
+        self.var = torch.where(half > 0, half, torch.ones_like(half)).square()
+        self.min_radius, self.max_radius, self.momentum = float(min_radius), float(max_radius), float(momentum)
+        self.count = 0
+        self.dtype = dtype
+
+    @classmethod
+    def from_space(cls, space: Any, **kwargs: Any) -> ShellSampler:
+        """A sampler for a gymnasium ``Box`` (duck-typed: ``shape``, and ``low``/``high`` if present)."""
+        try:
+            shape = tuple(space.shape)
+        except (AttributeError, TypeError) as exc:
+            raise TypeError(f"expected a Box-like space with a shape, got {type(space).__name__}") from exc
+        return cls(shape, getattr(space, "low", -np.inf), getattr(space, "high", np.inf), **kwargs)
+
+    @torch.no_grad()
+    def observe(self, obs: Any) -> None:
+        """Fold a batch of trained observations ``(n, *shape)`` into the running statistics."""
+        x = torch.as_tensor(obs).detach().to("cpu", torch.float64).reshape(-1, self.mean.numel())
+        if x.shape[0] == 0:
+            return
+        rate = max(1.0 / (self.count + 1), self.momentum)
+        delta = x.mean(0) - self.mean
+        self.mean += rate * delta
+        self.var = (1 - rate) * self.var + rate * x.var(0, unbiased=False) + rate * (1 - rate) * delta.square()
+        self.count += 1
+
+    def std(self) -> torch.Tensor:
+        """Per-feature spread the radii are measured in (floored, never 0)."""
+        rms = float(self.var.mean().sqrt())
+        return self.var.sqrt().clamp_min(1e-3 * rms if rms > 0 else 1.0)
+
+    def __call__(self, n: int, generator: torch.Generator) -> torch.Tensor:
+        device = generator.device
+        u = torch.randn((n, self.mean.numel()), generator=generator, dtype=torch.float64, device=device)
+        lo, hi = np.log(self.min_radius), np.log(self.max_radius)
+        r = torch.exp(lo + (hi - lo) * torch.rand((n, 1), generator=generator, dtype=torch.float64, device=device))
+        x = self.mean.to(device) + r * self.std().to(device) * u
+        return x.reshape(n, *self.shape).to(self.dtype)
+
+    def __repr__(self) -> str:
+        return f"ShellSampler(shape={self.shape}, radii=[{self.min_radius}, {self.max_radius}], observed={self.count})"
+
+
 class MixtureSampler:
     """Draw each row from one of several samplers, with the given weights."""
 
@@ -131,6 +220,13 @@ def as_sampler(sampler: SamplerLike | Any) -> Sampler:
     if not callable(sampler):
         raise TypeError(f"sampler must be callable as sampler(n, generator), got {type(sampler).__name__}")
     return sampler
+
+
+def observe(sampler: Any, obs: Any) -> None:
+    """Pass trained observations to a sampler fitted to them (one with ``observe``, e.g. :class:`ShellSampler`)."""
+    fold = getattr(sampler, "observe", None)
+    if callable(fold):
+        fold(obs)
 
 
 def draw(sampler: Sampler, n: int, generator: torch.Generator) -> torch.Tensor:

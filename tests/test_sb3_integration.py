@@ -188,8 +188,8 @@ def test_discovery_and_errors() -> None:
     assert discover_taps(ppo)["features"].module is ppo.policy.mlp_extractor.policy_net
     override = discover_taps(ppo, features=ppo.policy.action_net)
     assert override["features"].module is ppo.policy.action_net
-    with pytest.raises(ValueError, match="pass sampler="):
-        default_sampler(dqn)  # CartPole has infinite velocity bounds
+    draws = default_sampler(dqn)(64, torch.Generator().manual_seed(0))  # CartPole: infinite velocity bounds
+    assert draws.shape == (64, 4) and bool(torch.isfinite(draws).all())
     monitor = make_monitor(ppo, sampler_for(ppo))
     with pytest.raises(ValueError, match="another policy"):
         dqn.learn(8, callback=ReliabilityCallback(monitor))

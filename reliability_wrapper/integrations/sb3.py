@@ -40,7 +40,7 @@ except ImportError as exc:  # pragma: no cover - exercised only without SB3
 
 from ..checkpoint import load_checkpoint, read_manifest, save_checkpoint
 from ..monitor import ReliabilityMonitor
-from ..samplers import BoxSampler, Sampler
+from ..samplers import Sampler, ShellSampler
 from ..types import SamplerLike
 from ..taps import TapSpec, as_spec, input_of, output_of
 
@@ -122,17 +122,20 @@ def policy_forward(model: BaseAlgorithm) -> Callable[[torch.Tensor], torch.Tenso
 
 
 def default_sampler(model: BaseAlgorithm) -> Sampler:
-    """Uniform irrelevant states in the observation box (only for a finite ``Box``).
+    """Irrelevant states at every scale around the trained observations (:class:`ShellSampler`).
 
-    :raises ValueError: for infinite bounds (CartPole's velocities, say): pass ``sampler=``
-        (e.g. ``BoxSampler(low, high)`` or ``GaussianSampler.fit(observations)``).
+    Works on unbounded Boxes (CartPole, MuJoCo) and on boxes far wider than the data: the
+    sampler follows the observations the monitor is trained on; the space's bounds only
+    place its draws before the first update.
+
+    :raises ValueError: for a space without a shape (``Dict``, say): pass ``sampler=``.
     """
     try:
-        return BoxSampler.from_space(model.observation_space)
+        return ShellSampler.from_space(model.observation_space)
     except (TypeError, ValueError) as exc:
         raise ValueError(
             f"cannot build a default sampler from {model.observation_space}: {exc}; "
-            "pass sampler=BoxSampler(low, high) or GaussianSampler.fit(observations)"
+            "pass sampler=ShellSampler(shape) or another (n, generator) -> observations callable"
         ) from exc
 
 

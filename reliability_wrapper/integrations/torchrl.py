@@ -39,6 +39,7 @@ except ImportError as exc:  # pragma: no cover - exercised only without TorchRL
 
 from ..keys import BOTH, LOSS, RELIABILITY, RND, nested_key
 from ..monitor import ReliabilityMonitor
+from ..samplers import ShellSampler, observe
 from ..types import NestedKey, SamplerLike
 from ..switch import Criterion, by_reliability, choose
 from ..taps import TapSpec, as_spec, input_of
@@ -80,7 +81,9 @@ def make_monitor(
     The monitor's ``output`` is the policy's output TensorDict.
 
     :param policy: the TorchRL policy module.
-    :param sampler: irrelevant-state sampler ``(n, generator) -> observations`` (required for now).
+    :param sampler: irrelevant-state sampler ``(n, generator) -> observations``; default a
+        :class:`~reliability_wrapper.samplers.ShellSampler` fitted to the trained observations,
+        for observations of the width of the policy's first ``nn.Linear`` (or of ``example``'s rows).
     :param taps: replaces :func:`discover_taps`.
     :param observation_key: where the policy reads the observation.
     :param monitor_kwargs: more keyword arguments of :class:`ReliabilityMonitor` (``rnd``, ``seed``, ...).
@@ -90,10 +93,19 @@ def make_monitor(
     def forward(obs: torch.Tensor) -> TensorDictBase:
         return policy(TensorDict({observation_key: obs}, batch_size=obs.shape[:1], device=obs.device))
 
-    if sampler is None:
-        raise ValueError("make_monitor needs sampler=: e.g. BoxSampler(low, high) or GaussianSampler.fit(observations)")
     taps = taps if taps is not None else discover_taps(policy)
+    if sampler is None:
+        sampler = ShellSampler(_observation_shape(policy, monitor_kwargs.get("example")))
     return ReliabilityMonitor(policy, sampler, taps, forward=forward, **monitor_kwargs)
+
+
+def _observation_shape(policy: nn.Module, example: torch.Tensor | None) -> tuple[int, ...]:
+    if example is not None:
+        return tuple(example.shape[1:])
+    linears = [m for m in policy.modules() if isinstance(m, nn.Linear)]
+    if not linears or isinstance(linears[0], nn.LazyLinear) or linears[0].in_features <= 0:
+        raise ValueError(f"cannot tell the observation width of {type(policy).__name__}; pass sampler= or example=")
+    return (linears[0].in_features,)
 
 
 def _scores_to(td: TensorDictBase, scores: Any, rnd: bool) -> None:
@@ -206,10 +218,12 @@ class ReliabilityLoss(LossModule):
         """
         monitor = self.monitor
         obs = self._observations(tensordict)
+        observe(monitor.sampler, obs)
         irrelevant = monitor.sampler(obs.shape[0], monitor.generator).to(device=obs.device, dtype=obs.dtype)
         feats = monitor.features(torch.cat([obs, irrelevant]))
         n, out = obs.shape[0], {}
         for name, est in monitor.reliability.items():
+            est.observe(feats[name][:n])  # running statistics of the trained features (no gradient)
             terms = est.loss(feats[name][:n], feats[name][n:])
             out[(LOSS, RELIABILITY, name)] = terms["loss"]
             out[nested_key(RELIABILITY, name)] = -terms["improve"].detach()

@@ -1,0 +1,98 @@
+"""Running statistics of the trained states: per-feature z-scores and a far-state factor.
+
+Both reliability networks read ``z = (x - mean) / std``, with ``mean`` and ``std``
+running statistics of the *trained* states only (never of the irrelevant ones). The
+same statistics give every row its mean squared z-score ``m = mean_k z_k^2``, about
+1 on trained states and growing without bound with the distance from them in any
+direction. The far-state factor ``exp(-decay * max(0, m / tail - 1))`` is 1 up to
+``tail`` (a running high quantile of ``m`` on trained batches) and decays to 0
+beyond it, so a score multiplied by it vanishes far from the trained states by
+construction, whatever the networks learnt there (see ``docs/far_states.md``).
+
+Everything lives in buffers: the statistics travel with ``state_dict()``,
+checkpoints and ``.to()``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+class RunningStandardizer(nn.Module):
+    """Per-feature running mean and variance of trained states, plus the tail of ``m``.
+
+    Update rate ``max(1 / (n + 1), momentum)`` after ``n`` updates: the first
+    ``1 / momentum`` batches are averaged exactly, later ones are followed with an
+    exponential moving average (features of a policy that is still training drift).
+
+    :param features: width of the rows.
+    :param momentum: the update rate once warmed up, in ``(0, 1]``.
+    :param quantile: which quantile of the trained rows' ``m`` defines ``tail``, in ``(0, 1]``.
+    :param decay: rate of the far-state factor beyond ``tail`` (> 0).
+    :param min_std: smallest standard deviation, relative to the root mean square of all
+        features' standard deviations (a constant feature would otherwise divide by 0).
+    """
+
+    def __init__(
+        self,
+        features: int,
+        *,
+        momentum: float = 0.01,
+        quantile: float = 0.99,
+        decay: float = 2.0,
+        min_std: float = 1e-6,
+    ) -> None:
+        super().__init__()
+        if not 0 < momentum <= 1:
+            raise ValueError(f"momentum must be in (0, 1], got {momentum}")
+        if not 0 < quantile <= 1:
+            raise ValueError(f"quantile must be in (0, 1], got {quantile}")
+        if not decay > 0:
+            raise ValueError(f"decay must be > 0, got {decay}")
+        if not min_std > 0:
+            raise ValueError(f"min_std must be > 0, got {min_std}")
+        self.momentum, self.quantile, self.decay, self.min_std = float(momentum), float(quantile), float(decay), float(min_std)
+        self.register_buffer("count", torch.zeros((), dtype=torch.int64))
+        self.register_buffer("mean", torch.zeros(features))
+        self.register_buffer("var", torch.ones(features))
+        self.register_buffer("tail", torch.ones(()))
+
+    def std(self) -> torch.Tensor:
+        """Per-feature standard deviation used for the z-scores (floored, never 0)."""
+        var = self.var.clamp_min(0.0)
+        floor = self.min_std * var.mean().sqrt() + torch.finfo(var.dtype).tiny
+        return var.sqrt().clamp_min(floor)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(x - mean) / std`` per feature."""
+        return (x - self.mean) / self.std()
+
+    def factor(self, z: torch.Tensor) -> torch.Tensor:
+        """The far-state factor per row of standardised ``z``, in ``[0, 1]``.
+
+        :param z: ``(batch, features)`` z-scores (:meth:`forward`).
+        :return: ``(batch,)``: 1 where ``m <= tail``, ``exp(-decay (m / tail - 1))`` beyond.
+        """
+        m = z.square().mean(1)
+        f = torch.exp(-self.decay * torch.relu(m / self.tail - 1.0))
+        return torch.nan_to_num(f, nan=0.0)
+
+    @torch.no_grad()
+    def update(self, x: torch.Tensor) -> None:
+        """Fold a batch of trained rows ``(batch, features)`` into the statistics."""
+        x = x.to(self.mean.dtype)
+        rate = max(1.0 / (int(self.count) + 1), self.momentum)
+        bmean = x.mean(0)
+        bvar = x.var(0, unbiased=False)
+        delta = bmean - self.mean
+        self.mean.add_(rate * delta)
+        self.var.mul_(1.0 - rate).add_(rate * bvar + rate * (1.0 - rate) * delta.square())
+        m = self(x).square().mean(1)
+        q = torch.quantile(m.to(torch.float64), self.quantile).to(self.tail.dtype)
+        q = torch.nan_to_num(q, nan=1.0, posinf=torch.finfo(self.tail.dtype).max).clamp_min(1e-6)
+        self.tail.mul_(1.0 - rate).add_(rate * q)
+        self.count += 1
+
+    def extra_repr(self) -> str:
+        return f"features={self.mean.numel()}, momentum={self.momentum}, quantile={self.quantile}, decay={self.decay}"
