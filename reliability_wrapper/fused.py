@@ -294,10 +294,14 @@ class FusedScorer:
         return out
 
     @torch.no_grad()
-    def __call__(self, features: Mapping[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]] | None:
+    def __call__(
+        self, features: Mapping[str, torch.Tensor], gate: str | None = None
+    ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]] | None:
         """Reliability and RND uncertainty per tap (plus ``"both"`` with several taps).
 
         :param features: tap name -> ``(batch, width)`` features (as captured by the taps).
+        :param gate: a tap whose reliability estimator's far-state factor also multiplies
+            every other tap's reliability (the monitor passes ``"input"``); ``None``: none.
         :return: ``(reliability, uncertainty)`` dicts, or ``None`` when the scorer declines
             (an untrained reliability estimator or a network it cannot fuse).
         """
@@ -327,6 +331,12 @@ class FusedScorer:
                     dest.update(zip(taps, block.unbind(0)))
                     if len(taps) == len(self.taps):
                         whole[i] = block
+        std = standardizer_of(self.reliability[gate]) if gate in self.reliability else None
+        if std is not None and self.reliability[gate].far_decay is not None:
+            factor = std.factor(xs[gate] / std.std())  # xs[gate] is centred already
+            for t in rel:
+                if t != gate:
+                    rel[t].mul_(factor)  # in place: a view of its group's block, which stays consistent
         for block, dest in zip(whole, (rel, unc)):
             if len(dest) > 1:
                 dest[BOTH] = block.mean(0) if block is not None else torch.stack([dest[t] for t in self.taps if t in dest]).mean(0)

@@ -16,7 +16,7 @@ from torch import nn
 
 from ._validation import ReliabilityInputError
 from .estimator import ReliabilityEstimator
-from .keys import BOTH, LOSS, RELIABILITY, RND, flat_key, term_key
+from .keys import BOTH, INPUT, LOSS, RELIABILITY, RND, flat_key, term_key
 from .fused import FusedScorer, all_finite, fused_update
 from .rnd import RNDEstimator
 from .samplers import as_sampler, draw, observe
@@ -76,6 +76,12 @@ class ReliabilityMonitor(nn.Module):
     :param fused: score all estimators in stacked passes and train each reliability estimator
         in one pass over trained + irrelevant rows (:mod:`~reliability_wrapper.fused`); the
         unfused path is the reference implementation. A plain attribute: set it to switch.
+
+    Every tap's reliability is also multiplied by the ``"input"`` tap's far-state factor
+    (:mod:`~reliability_wrapper.standardizer`), when there is an ``"input"`` tap: a state
+    far from every trained observation reads 0 on the feature taps too, even where the
+    policy maps it onto familiar features. ``input_factor`` (a plain attribute, default
+    True) turns that off.
     """
 
     def __init__(
@@ -121,6 +127,7 @@ class ReliabilityMonitor(nn.Module):
                 self.rnd[name] = RNDEstimator(size, **{"seed": self.seed + 1000 + i, **rkw})
         self.to(feats[next(iter(feats))].device)
         self.fused = bool(fused)
+        self.input_factor = True
         self._scorer = FusedScorer(self.reliability, self.rnd)
 
     # -- plumbing ----------------------------------------------------------------
@@ -159,11 +166,16 @@ class ReliabilityMonitor(nn.Module):
     @torch.no_grad()
     def score_features(self, features: Mapping[str, torch.Tensor]) -> MonitorOutput:
         """Scores of captured features (see :meth:`capture`); ``output`` is ``None``."""
+        gate = INPUT if self.input_factor and INPUT in self.reliability else None
         if self.fused:
-            scores = self._scorer(features)
+            scores = self._scorer(features, gate)
             if scores is not None:  # None: untrained (exact 0 needs the unfused path) or not fusable
                 return MonitorOutput(None, *scores)
         rel = {n: self.reliability[n].reliability(_flatten(features[n])) for n in self.feature_sizes}
+        if gate is not None and self.reliability[gate].far_decay is not None:
+            est = self.reliability[gate]
+            factor = est.prepare(est._check(_flatten(features[gate])))[1]
+            rel = {n: v if n == gate else v * factor for n, v in rel.items()}
         unc = {n: self.rnd[n].uncertainty(_flatten(features[n])) for n in self.rnd}
         return MonitorOutput(None, _with_both(rel), _with_both(unc))
 
