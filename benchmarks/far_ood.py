@@ -1,7 +1,7 @@
 """Far states: does reliability read 0 far from every state a policy was trained on?
 
     python benchmarks/far_ood.py          # 5 agents x 3 seeds, the library's estimator (about 15 minutes on 2 cores)
-    python benchmarks/far_ood.py --designs default paper paper+box z z+gausswave z+factor+gausswave  # the comparison
+    python benchmarks/far_ood.py --seeds 1 --designs default paper paper+box z z+gausswave z+factor z+factor+gausswave default+gausswave
     python benchmarks/far_ood.py --quick  # tiny budgets, 1 seed (a smoke run, numbers meaningless)
 
 Harness. Each agent (point-mass DQN with SB3 and with TorchRL, PPO on CartPole-v1 and on
@@ -52,16 +52,21 @@ SCALES = (1e3, 1e6)
 LIMIT_MEAN, LIMIT_AUROC = 0.05, 0.99
 """what "reads 0 far away" means here: mean reliability at most 0.05, AUROC trained vs far at least 0.99"""
 
-#: Estimator designs: keyword arguments of ReliabilityEstimator, plus an optional "sampler"
-#: ("box": uniform on the observation box, for bounded spaces only).
+#: Estimator designs: keyword arguments of ReliabilityEstimator, plus two of the monitor:
+#: "sampler" ("box": uniform on the observation box, bounded spaces only) and "input_factor"
+#: (the input tap's far-state factor on every tap; on by default). "default" is the library's:
+#: z-scored inputs, softsign, the far-state factor on every tap and the input's on all taps.
 DESIGNS: dict[str, dict[str, Any]] = {
     "default": {},
     "paper": {"standardize": False, "far_decay": None},
     "paper+box": {"standardize": False, "far_decay": None, "sampler": "box"},
     "z": {"far_decay": None},
     "z+gausswave": {"far_decay": None, "activation": "gausswave", "later_bias": False},
-    "z+factor+gausswave": {"activation": "gausswave", "later_bias": False},
+    "z+factor": {"input_factor": False},
+    "z+factor+gausswave": {"input_factor": False, "activation": "gausswave", "later_bias": False},
+    "default+gausswave": {"activation": "gausswave", "later_bias": False},
 }
+MONITOR_KEYS = ("sampler", "input_factor")
 
 
 @dataclass
@@ -147,8 +152,8 @@ def run_design(cfg: Config, agent: far_agents.Trained, design: dict[str, Any], s
     sampler = make_sampler(design, agent)
     if sampler is None:
         return None
-    kwargs = {k: v for k, v in design.items() if k != "sampler"}
-    mon = agent.monitor(sampler, kwargs, seed)
+    mon = agent.monitor(sampler, {k: v for k, v in design.items() if k not in MONITOR_KEYS}, seed)
+    mon.input_factor = design.get("input_factor", True)
     rng = np.random.default_rng([seed, 11])
     untrained = scores(mon, agent.obs[rng.integers(0, len(agent.obs), cfg.scored)])
     t0 = time.perf_counter()

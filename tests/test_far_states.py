@@ -128,6 +128,25 @@ def test_fused_path_agrees_with_the_unfused_one(design: str) -> None:
             torch.testing.assert_close(got.rnd[k], v, rtol=1e-4, atol=1e-6)
 
 
+def test_feature_taps_read_zero_where_the_observation_is_far_even_if_the_features_look_familiar() -> None:
+    torch.manual_seed(2)
+    pol = nn.Sequential(nn.Linear(D, 16), nn.Tanh(), nn.Linear(16, 3))  # far inputs saturate: familiar-looking features
+    mon = ReliabilityMonitor(pol, ShellSampler((D,)), {"input": input_of(pol), "features": input_of(pol[2])}, seed=2)
+    gen = torch.Generator().manual_seed(2)
+    data = mixed_data(4096, gen)
+    for _ in range(300):
+        mon.update(data[torch.randint(0, len(data), (128,), generator=gen)])
+    trained = mon.score(data[:1024]).reliability
+    far = far_points(data, 256, gen)
+    for fused in (True, False):
+        mon.fused = fused
+        for tap in ("input", "features", "both"):
+            assert_reads_zero(trained[tap].numpy(), {k: mon.score(v).reliability[tap].numpy() for k, v in far.items()}, tap)
+    mon.input_factor = False  # the gate off: the input tap itself is unchanged by it
+    off = mon.score(far["direction_x1e4"]).reliability
+    assert torch.equal(off["input"], mon.score(far["direction_x1e4"]).reliability["input"])
+
+
 def test_checkpoint_round_trips_the_running_statistics(tmp_path) -> None:
     est, data = train_bare({"activation": "gausswave", "later_bias": False}, ShellSampler((D,)), updates=30)
     path = save_checkpoint(est, tmp_path / "est.safetensors")
