@@ -1,4 +1,5 @@
-"""DQN agents on the point-mass task with their reliability monitors, for the benchmarks.
+"""What the benchmarks share: the config-to-CLI path, independent jobs on worker processes, and
+DQN agents on the point-mass task with their reliability monitors.
 
 One function per framework builds the same experiment: a DQN with the paper's
 hyper-parameters (Table 1: batch 1024, learning rate 1e-3, soft target update 0.01,
@@ -9,21 +10,23 @@ untrained agent for the "before training" maps.
 
 from __future__ import annotations
 
-import argparse
 import copy
 import dataclasses
+import os
+import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
 
 from reliability_wrapper import ReliabilityMonitor
-from reliability_wrapper.pointmass import grid_starts, ring_starts
-from reliability_wrapper.pointmass import RolloutResult, rollout
+from reliability_wrapper.pointmass import RolloutResult, grid_starts, ring_starts, rollout
 
+C = TypeVar("C")
+R = TypeVar("R")
 SamplerFn = Callable[[int, torch.Generator], torch.Tensor]
 
 
@@ -300,28 +303,49 @@ def train_torchrl(cfg: AgentConfig, seed: int, quadrant: int | None, samplers: d
 TRAINERS: dict[str, Callable[..., TrainedAgent]] = {"sb3": train_sb3, "torchrl": train_torchrl}
 
 
-def add_dataclass_flags(parser: argparse.ArgumentParser, cls: type, docs: dict[str, str] | None = None) -> None:
-    """One ``--flag`` per dataclass field, defaulting to absent (so a caller sees what was given)."""
-    for f in dataclasses.fields(cls):
-        help_text = f"{(docs or {}).get(f.name, '')} (default: {f.default})"
-        flag, kw = "--" + f.name.replace("_", "-"), {"default": argparse.SUPPRESS, "help": help_text}
-        if f.type in ("bool", bool):
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, **kw)
-        elif "tuple" in str(f.type):
-            parser.add_argument(flag, type=lambda s: tuple(x for x in s.split(",") if x), **kw)
-        else:
-            parser.add_argument(flag, type=type(f.default), **kw)
+def cli(cls: type[C], argv: Sequence[str] | None = None, description: str | None = None) -> C:
+    """The one config-to-CLI path of every benchmark: a dataclass parsed by tyro.
+
+    Every field is a ``--flag`` (its docstring is the help); ``--quick`` first switches to the
+    class's ``quick_budget()`` (when it has one) and explicitly given flags still win.
+
+    :param cls: the config dataclass.
+    :param argv: arguments; ``None`` means ``sys.argv[1:]``.
+    :param description: the ``--help`` text; default the class docstring.
+    :return: the parsed config.
+    """
+    import tyro
+
+    args = list(sys.argv[1:] if argv is None else argv)
+    default = cls()
+    if "--quick" in args and hasattr(default, "quick_budget"):
+        default = dataclasses.replace(default, quick=True).quick_budget()
+    return tyro.cli(cls, args=args, default=default, description=description)
 
 
-def field_docs(*classes: type) -> dict[str, str]:
-    """The docstring under each dataclass field, for ``--help``."""
-    import ast
-    import inspect
+def run_jobs(fn: Callable[..., R], jobs: Sequence[tuple], workers: int = 1) -> list[R]:
+    """Run independent jobs ``fn(*job)`` serially (``workers=1``) or in worker processes; results in job order.
 
-    docs: dict[str, str] = {}
-    for cls in classes:
-        body = ast.parse(inspect.getsource(cls)).body[0].body
-        for a, b in zip(body, body[1:]):
-            if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant):
-                docs[a.target.id] = str(b.value.value)
-    return docs
+    Each worker is a fresh process (``spawn``) with one torch thread, so a job's result
+    depends only on its arguments: the same seeds give the same numbers serially or in parallel.
+
+    :param fn: a module-level function (picklable).
+    :param jobs: one argument tuple per job.
+    :param workers: processes to use; ``0`` means the machine's cores.
+    :return: ``[fn(*job) for job in jobs]``.
+    """
+    workers = (os.cpu_count() or 1) if workers == 0 else workers
+    if workers < 1:
+        raise ValueError(f"workers must be >= 0, got {workers}")
+    if workers == 1 or len(jobs) <= 1:
+        return [fn(*job) for job in jobs]
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp.get_context("spawn"), initializer=_one_thread) as pool:
+        futures = [pool.submit(fn, *job) for job in jobs]
+        return [f.result() for f in futures]
+
+
+def _one_thread() -> None:
+    torch.set_num_threads(1)

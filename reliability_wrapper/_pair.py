@@ -1,21 +1,21 @@
 """Plumbing shared by the two-network estimators: checks, device, and the one guarded optimiser step.
 
 Every training path (:meth:`PairEstimator._step`, :func:`~reliability_wrapper.fused.fused_update`,
-the TorchRL loss) ends in :func:`guarded_step`, which guarantees that an update never
-leaves weights or optimiser state non-finite: a non-finite loss, non-finite gradients,
-or non-finite weights or Adam moments after the step restore the estimator exactly as
-it was before the call (weights, optimiser state, ``updates_``) and raise
-:class:`~reliability_wrapper.ReliabilityUpdateError`. Inside :func:`atomic` (what
-:meth:`ReliabilityMonitor.update` uses) a refusal by any estimator also undoes the steps
-that the other estimators took earlier in the same block.
+the TorchRL loss) ends in :func:`guarded_update` (or :func:`guarded_step`), which guarantees
+that an update never leaves weights, optimiser state or buffers non-finite: a non-finite
+loss, non-finite gradients, or non-finite weights, Adam moments or running statistics after
+the step restore the estimator exactly as it was before the call (weights, optimiser state,
+every buffer: ``updates_`` and the running statistics) and raise
+:class:`~reliability_wrapper.ReliabilityUpdateError`. :func:`restoring` (what
+:meth:`ReliabilityMonitor.transaction` uses) restores several estimators at once when a
+block fails, so a refusal by one also undoes the steps the others took before it.
 """
 
 from __future__ import annotations
 
 import contextlib
-import contextvars
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
 import torch
@@ -26,8 +26,6 @@ from .networks import first_parameter
 
 #: Estimator constructors call this (re-exported name): every hyper-parameter checked up front.
 check_config = check_estimator_config
-
-_UNDO: contextvars.ContextVar[list[_Snapshot] | None] = contextvars.ContextVar("reliability_undo", default=None)
 
 
 def _finite(tensors: list[torch.Tensor]) -> bool:
@@ -40,7 +38,7 @@ def _finite(tensors: list[torch.Tensor]) -> bool:
 
 
 class _Snapshot:
-    """Copies of an estimator's trained weights and optimiser state, restorable bit for bit."""
+    """Copies of an estimator's trained weights, optimiser state and buffers, restorable bit for bit."""
 
     def __init__(self, est: PairEstimator) -> None:
         self.est = est
@@ -52,14 +50,16 @@ class _Snapshot:
             for p in self.params
             if p in state
         }
-        self.updates = est.updates_.clone()
+        self.buffers = list(est.buffers())  # updates_, running statistics, ...
+        self.buffer_values = [b.detach().clone() for b in self.buffers]
 
     def restore(self) -> None:
         est = self.est
         with torch.no_grad():
             for p, w in zip(self.params, self.weights):
                 p.copy_(w)
-            est.updates_.copy_(self.updates)
+            for b, v in zip(self.buffers, self.buffer_values):
+                b.copy_(v)
         for p in self.params:
             saved = self.state.get(id(p))
             if saved is None:
@@ -70,63 +70,74 @@ class _Snapshot:
 
 
 @contextlib.contextmanager
-def atomic() -> Iterator[None]:
-    """All :func:`guarded_step` calls inside the block succeed together or are all undone.
+def restoring(estimators: Iterable[PairEstimator]) -> Iterator[None]:
+    """The estimators exactly as at entry (weights, optimiser state, buffers) if the block raises.
 
-    :raises ReliabilityUpdateError: (or any other error from the block) after undoing every step.
+    :param estimators: every estimator the block may change.
     """
-    outer = _UNDO.get()
-    undo: list[_Snapshot] = []
-    token = _UNDO.set(undo)
+    snaps = [_Snapshot(est) for est in estimators]
     try:
         yield
     except BaseException:
-        for snap in reversed(undo):
+        for snap in reversed(snaps):
             snap.restore()
         raise
-    finally:
-        _UNDO.reset(token)
-    if outer is not None:
-        outer.extend(undo)
+
+
+def guarded_update(est: PairEstimator, compute: Callable[[], dict[str, torch.Tensor]]) -> dict[str, float]:
+    """Run ``compute()`` and one optimiser step on its ``"loss"``, never leaving the estimator non-finite.
+
+    ``compute`` may change buffers first (e.g. fold the batch into running statistics):
+    the snapshot is taken before it runs, so a refusal, or any error inside, restores
+    those too.
+
+    :param est: the estimator whose trained network (and optimiser) takes the step.
+    :param compute: returns ``{"loss": differentiable scalar, ...}``; every term is returned as a float.
+    :return: the terms as floats; ``est.updates_`` has grown by one.
+    :raises ReliabilityUpdateError: if the loss, the gradients, or the weights, optimiser
+        state or buffers after the step are not finite; the estimator is then exactly as before.
+    """
+    snap = _Snapshot(est)
+    try:
+        return _step(est, compute(), snap)
+    except BaseException:
+        snap.restore()
+        raise
 
 
 def guarded_step(est: PairEstimator, terms: dict[str, torch.Tensor]) -> dict[str, float]:
-    """One optimiser step on ``terms["loss"]`` that never leaves the estimator non-finite.
+    """:func:`guarded_update` of terms already computed (nothing changed before the call)."""
+    return guarded_update(est, lambda: terms)
 
-    :param est: the estimator whose trained network (and optimiser) takes the step.
-    :param terms: ``{"loss": differentiable scalar, ...}``; every term is returned as a float.
-    :return: the terms as floats; ``est.updates_`` has grown by one.
-    :raises ReliabilityUpdateError: if the loss, the gradients, or the weights or optimiser
-        state after the step are not finite; the estimator is then exactly as before.
-    """
+
+def _step(est: PairEstimator, terms: dict[str, torch.Tensor], snap: _Snapshot) -> dict[str, float]:
     values = {k: float(v.detach()) for k, v in terms.items()}
     what = f"{type(est).__name__}.{est.trained_name}"
     hint = "scale or clip the observations/features (e.g. VecNormalize), or lower lr"
+    unchanged = "update refused, weights, optimiser state and statistics unchanged"
     if not math.isfinite(values["loss"]):
         raise ReliabilityUpdateError(
-            f"{what}: the loss is {values['loss']} on this batch (its values overflow the network); "
-            f"update refused, weights and optimiser state unchanged; {hint}"
+            f"{what}: the loss is {values['loss']} on this batch (its values overflow the network); {unchanged}; {hint}"
         )
-    snap = _Snapshot(est)
     est.optimizer.zero_grad(set_to_none=True)
     terms["loss"].backward()
     try:
         est.optimizer.step()
     except RuntimeError as exc:  # e.g. a step size that overflows the parameters' dtype
-        snap.restore()
-        raise ReliabilityUpdateError(f"{what}: the optimiser step failed ({exc}); update refused, weights and optimiser state unchanged; {hint}") from exc
+        raise ReliabilityUpdateError(f"{what}: the optimiser step failed ({exc}); {unchanged}; {hint}") from exc
     # One check after the step covers non-finite gradients too (they make the step non-finite);
     # the first moment stays finite whenever gradients, weights and second moments are.
     state = [st["exp_avg_sq"] for p in snap.params if "exp_avg_sq" in (st := est.optimizer.state.get(p, {}))]
-    if not _finite([*snap.params, *state]):
+    if not _finite([*snap.params, *state, *snap.buffers]):
         grads_ok = _finite([p.grad for p in snap.params if p.grad is not None])
-        snap.restore()
-        cause = "the optimiser step would make weights or Adam moments non-finite" if grads_ok else "non-finite gradients on this batch"
-        raise ReliabilityUpdateError(f"{what}: {cause} (loss {values['loss']}); update refused, weights and optimiser state unchanged; {hint}")
+        if not grads_ok:
+            cause = "non-finite gradients on this batch"
+        elif not _finite(snap.buffers):
+            cause = "the batch would make the running statistics non-finite"
+        else:
+            cause = "the optimiser step would make weights or Adam moments non-finite"
+        raise ReliabilityUpdateError(f"{what}: {cause} (loss {values['loss']}); {unchanged}; {hint}")
     est.updates_ += 1
-    undo = _UNDO.get()
-    if undo is not None:
-        undo.append(snap)
     return values
 
 
@@ -167,3 +178,7 @@ class PairEstimator(nn.Module):
     def _step(self, terms: dict[str, torch.Tensor]) -> dict[str, float]:
         """One guarded optimiser step on ``terms["loss"]``; the frozen network never moves."""
         return guarded_step(self, terms)
+
+    def _update(self, compute: Callable[[], dict[str, torch.Tensor]]) -> dict[str, float]:
+        """:func:`guarded_update`: ``compute`` may fold the batch into buffers before the loss."""
+        return guarded_update(self, compute)

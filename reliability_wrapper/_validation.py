@@ -15,8 +15,8 @@ Rules (documented once, applied everywhere):
 - numpy arrays and Python sequences are converted with ``torch.as_tensor``.
 
 Hyper-parameters (:func:`check_estimator_config`, called by both estimators before any
-network is built): ``lr > 0``, ``lam >= 0``, ``p > 0`` and ``forget_weight >= 0``, each a
-finite real number (NaN fails every comparison, so finiteness is tested first); layer
+network is built): ``lr > 0``, ``lam >= 0``, ``p > 0``, ``forget_weight >= 0``, ``far_decay > 0`` (or
+``None``) and ``0 < stats_momentum <= 1``, each a finite real number (NaN fails every comparison, so finiteness is tested first); layer
 widths are positive ints, and ``hidden`` a sequence of them (a string such as ``"16"``
 is refused, ``8.7`` is not rounded).
 """
@@ -157,6 +157,8 @@ def check_estimator_config(
     lam: Any = 0.0,
     p: Any = 1.0,
     forget_weight: Any = 0.0,
+    far_decay: Any = None,
+    stats_momentum: Any = 0.5,
 ) -> tuple[int, tuple[int, ...], int]:
     """Every hyper-parameter of an estimator, checked before any network is built.
 
@@ -170,4 +172,7 @@ def check_estimator_config(
     check_number("lam", lam)
     check_number("p", p, inclusive=False)
     check_number("forget_weight", forget_weight)
+    if far_decay is not None:
+        check_number("far_decay", far_decay, inclusive=False)
+    check_number("stats_momentum", stats_momentum, inclusive=False, high=1.0)
     return in_features, sizes, out_features

@@ -7,6 +7,7 @@ Sign convention: ``reliability`` is larger = more trustworthy, in ``[0, 1]``;
 from __future__ import annotations
 
 import contextlib
+import copy
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -16,11 +17,11 @@ from torch import nn
 
 from ._validation import ReliabilityInputError
 from .estimator import ReliabilityEstimator
-from .keys import BOTH, LOSS, RELIABILITY, RND, flat_key, term_key
+from .keys import BOTH, INPUT, LOSS, RELIABILITY, RND, flat_key, term_key
 from .fused import FusedScorer, all_finite, fused_update
 from .rnd import RNDEstimator
-from ._pair import atomic
-from .samplers import as_sampler, draw
+from ._pair import restoring
+from .samplers import as_sampler, draw, observe
 from .types import SamplerLike
 from .taps import TapSet, TapSpec, input_of
 
@@ -86,6 +87,12 @@ class ReliabilityMonitor(nn.Module):
     :param fused: score all estimators in stacked passes and train each reliability estimator
         in one pass over trained + irrelevant rows (:mod:`~reliability_wrapper.fused`); the
         unfused path is the reference implementation. A plain attribute: set it to switch.
+
+    Every tap's reliability is also multiplied by the ``"input"`` tap's far-state factor
+    (:mod:`~reliability_wrapper.standardizer`), when there is an ``"input"`` tap: a state
+    far from every trained observation reads 0 on the feature taps too, even where the
+    policy maps it onto familiar features. ``input_factor`` (a plain attribute, default
+    True) turns that off.
     """
 
     def __init__(
@@ -134,6 +141,7 @@ class ReliabilityMonitor(nn.Module):
             raise
         self.to(feats[next(iter(feats))].device)
         self.fused = bool(fused)
+        self.input_factor = True
         self._scorer = FusedScorer(self.reliability, self.rnd)
 
     # -- plumbing ----------------------------------------------------------------
@@ -152,7 +160,9 @@ class ReliabilityMonitor(nn.Module):
         x = draw(self.sampler, n, generator)
         if not all_finite(x):
             bad = int((~torch.isfinite(x.reshape(n, -1)).all(1)).sum())
-            raise ReliabilityInputError(f"sampler {self.sampler!r} returned NaN or inf in {bad} of {n} rows; fix the sampler")
+            fitted = callable(getattr(self.sampler, "observe", None))
+            why = " (it is fitted to the trained observations: are they of a sane scale?)" if fitted else ""
+            raise ReliabilityInputError(f"sampler {self.sampler!r} returned NaN or inf in {bad} of {n} rows{why}; fix the sampler")
         return x
 
     def _observations(self, obs: Any, name: str = "observations", *, train: bool = False) -> torch.Tensor:
@@ -213,11 +223,16 @@ class ReliabilityMonitor(nn.Module):
     @torch.no_grad()
     def score_features(self, features: Mapping[str, torch.Tensor]) -> MonitorOutput:
         """Scores of captured features (see :meth:`capture`); ``output`` is ``None``."""
+        gate = INPUT if self.input_factor and INPUT in self.reliability else None
         if self.fused and all(f.shape[0] > 0 for f in features.values()):  # empty batches: unfused path
-            scores = self._scorer(features)
+            scores = self._scorer(features, gate)
             if scores is not None:  # None: untrained (exact 0 needs the unfused path) or not fusable
                 return MonitorOutput(None, *scores)
         rel = {n: self.reliability[n].reliability(_flatten(features[n])) for n in self.feature_sizes}
+        if gate is not None and self.reliability[gate].far_decay is not None:
+            est = self.reliability[gate]
+            factor = est.prepare(est._check(_flatten(features[gate])))[1]
+            rel = {n: v if n == gate else v * factor for n, v in rel.items()}
         unc = {n: self.rnd[n].uncertainty(_flatten(features[n])) for n in self.rnd}
         return MonitorOutput(None, _with_both(rel), _with_both(unc))
 
@@ -256,9 +271,10 @@ class ReliabilityMonitor(nn.Module):
         Trained features come from ``obs``, irrelevant ones from as many sampler draws
         (or ``irrelevant``) passed through the same policy, in one forward pass.
 
-        All estimators update together or not at all: if one refuses its step (a batch
-        whose values overflow its networks, see :func:`~reliability_wrapper._pair.guarded_step`),
-        the steps the others took in this call are undone and the error names the tap.
+        All or nothing (:meth:`transaction`): if one estimator refuses its step (a batch
+        whose values overflow its networks, see :func:`~reliability_wrapper._pair.guarded_update`),
+        the steps the others took in this call, the sampler's fitted statistics and the
+        generator are restored, and the error names the tap.
 
         :param obs: ``(batch, *obs_shape)`` floating observations the policy was trained on.
         :param irrelevant: ``(m, *obs_shape)`` irrelevant observations; default ``batch`` sampler draws.
@@ -267,14 +283,15 @@ class ReliabilityMonitor(nn.Module):
             when a step was refused); the estimators are then unchanged.
         """
         obs = self._observations(obs, train=True)
-        if irrelevant is None:
-            irrelevant = self.irrelevant_like(obs)
-        else:
+        if irrelevant is not None:
             irrelevant = self._observations(irrelevant, "irrelevant", train=True).to(device=obs.device, dtype=obs.dtype)
         n = obs.shape[0]
-        feats = self.features(torch.cat([obs, irrelevant]))
         logs: dict[str, float] = {}
-        with atomic():
+        with self.transaction():
+            observe(self.sampler, obs)  # samplers fitted to the trained observations (ShellSampler)
+            if irrelevant is None:
+                irrelevant = self.irrelevant_like(obs)
+            feats = self.features(torch.cat([obs, irrelevant]))
             for name, est in self.reliability.items():
                 f = feats[name]
                 with _naming(flat_key(RELIABILITY, name)):
@@ -285,6 +302,28 @@ class ReliabilityMonitor(nn.Module):
                 with _naming(flat_key(RND, name)):
                     logs[term_key(LOSS, RND, name)] = est.update(feats[name][:n])["loss"]
         return logs
+
+    @contextlib.contextmanager
+    def transaction(self) -> Iterator[None]:
+        """Undo everything an update changed if the block fails.
+
+        Restored on any error inside the block: every estimator, exactly as on entry
+        (:func:`~reliability_wrapper._pair.restoring`), the statistics a sampler with an
+        ``observe`` method fitted (its attributes, deep-copied on entry), and the
+        generator of the irrelevant draws.
+        """
+        fitted = callable(getattr(self.sampler, "observe", None)) and hasattr(self.sampler, "__dict__")
+        sampler_state = copy.deepcopy(vars(self.sampler)) if fitted else None
+        generator_state = self.generator.get_state()
+        try:
+            with restoring([*self.reliability.values(), *self.rnd.values()]):
+                yield
+        except BaseException:
+            if sampler_state is not None:
+                vars(self.sampler).clear()
+                vars(self.sampler).update(sampler_state)
+            self.generator.set_state(generator_state)
+            raise
 
     def config_dict(self) -> dict[str, Any]:
         """What a checkpoint manifest records about this monitor."""

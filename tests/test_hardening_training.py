@@ -17,7 +17,7 @@ from reliability_wrapper import (
     RNDEstimator,
     input_of,
 )
-from reliability_wrapper._pair import atomic, guarded_step
+from reliability_wrapper._pair import guarded_step, restoring
 from reliability_wrapper.fused import fused_update
 
 G = torch.Generator().manual_seed(0)
@@ -133,10 +133,10 @@ def test_monitor_update_is_all_or_nothing(fused):
     assert float(mon.score(X).reliability["both"].mean()) > 0
 
 
-def test_atomic_undoes_earlier_steps_of_the_block():
+def test_restoring_undoes_earlier_steps_of_the_block():
     a, b = trained("unfused", 0), trained("unfused", 1)
     before = snapshot(a), snapshot(b)
-    with pytest.raises(ReliabilityUpdateError), atomic():
+    with pytest.raises(ReliabilityUpdateError), restoring([a, b]):
         a.update(X, 3 * X.flip(0))
         b.update(HUGE["f64 1e300, mixed signs"], X)
     assert_same(before[0], snapshot(a))
@@ -201,3 +201,52 @@ def test_monitor_refuses_empty_irrelevant_and_empty_observations():
     with pytest.raises(ReliabilityInputError, match="observations: an update needs a non-empty batch"):
         mon.update(torch.zeros(0, 4))
     assert_same(before, snapshot(mon))
+
+
+def _shell_monitor() -> ReliabilityMonitor:
+    from reliability_wrapper.samplers import ShellSampler
+
+    torch.manual_seed(0)
+    policy = nn.Sequential(nn.Linear(4, 8), nn.Tanh(), nn.Linear(8, 2))
+    return ReliabilityMonitor(policy, ShellSampler((4,)), {"input": input_of(policy), "features": policy[1]})
+
+
+def _sampler_state(mon: ReliabilityMonitor) -> dict:
+    return {"mean": mon.sampler.mean.clone(), "var": mon.sampler.var.clone(), "count": mon.sampler.count, "gen": mon.generator.get_state()}
+
+
+def test_a_refused_monitor_update_restores_the_fitted_sampler_and_the_generator():
+    mon = _shell_monitor()
+    mon.update(X)
+    before, sampler = snapshot(mon), _sampler_state(mon)
+    with pytest.raises(ReliabilityInputError, match="sane scale|unchanged"):  # refused, sampler or estimators
+        mon.update(HUGE["f64 1e300, mixed signs"])
+    assert_same(before, snapshot(mon))  # weights, Adam state and the running statistics (buffers)
+    after = _sampler_state(mon)
+    assert torch.equal(after["mean"], sampler["mean"]) and torch.equal(after["var"], sampler["var"])
+    assert after["count"] == sampler["count"] and torch.equal(after["gen"], sampler["gen"])
+    twin = _shell_monitor()
+    twin.update(X)
+    assert mon.update(X) == twin.update(X)  # as if the refused call never happened
+
+
+def test_torchrl_loss_update_is_guarded_and_restores_everything():
+    pytest.importorskip("torchrl")
+    from tensordict import TensorDict
+    from tensordict.nn import TensorDictModule
+
+    from reliability_wrapper.integrations.torchrl import ReliabilityLoss, ReliabilityModule
+    from reliability_wrapper.samplers import ShellSampler
+
+    torch.manual_seed(0)
+    net = TensorDictModule(nn.Sequential(nn.Linear(4, 8), nn.Tanh(), nn.Linear(8, 2)), ["observation"], ["action_value"])
+    scored = ReliabilityModule(net, ShellSampler((4,)))
+    loss = ReliabilityLoss(scored)
+    loss.update(TensorDict({"observation": X}, batch_size=[64]))
+    mon = scored.monitor
+    before, sampler = snapshot(mon), _sampler_state(mon)
+    with pytest.raises(ReliabilityInputError, match="sane scale|unchanged"):
+        loss.update(TensorDict({"observation": HUGE["f32 3e38, mixed signs"]}, batch_size=[64]))
+    assert_same(before, snapshot(mon))
+    assert torch.equal(mon.sampler.mean, sampler["mean"]) and mon.sampler.count == sampler["count"]
+    assert all_finite(mon)
