@@ -59,9 +59,14 @@ class RunningStandardizer(nn.Module):
         self.register_buffer("tail", torch.ones(()))
 
     def std(self) -> torch.Tensor:
-        """Per-feature standard deviation used for the z-scores (floored, never 0)."""
+        """Per-feature standard deviation used for the z-scores (floored, never 0).
+
+        With no spread at all yet (a first batch of identical rows) the floor is 1, not
+        float's smallest number: z-scores of other rows would otherwise overflow the networks.
+        """
         var = self.var.clamp_min(0.0)
-        floor = self.min_std * var.mean().sqrt() + torch.finfo(var.dtype).tiny
+        rms = var.mean().sqrt()
+        floor = torch.where(rms > 0, self.min_std * rms + torch.finfo(var.dtype).tiny, torch.ones_like(rms))
         return var.sqrt().clamp_min(floor)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

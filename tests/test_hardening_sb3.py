@@ -151,3 +151,29 @@ def test_callback_takes_rollout_observations_as_stored_under_vecnormalize_on_pol
     rows = rng.integers(0, buf.buffer_size, size=16)
     envs = rng.integers(0, buf.observations.shape[1], size=16)
     np.testing.assert_array_equal(batch.numpy(), buf.observations[rows, envs])  # not normalised twice
+
+
+def test_callback_skips_refused_updates_counts_and_warns_and_the_agent_learns_as_without_it():
+    plain = build("DQN")
+    plain.learn(128)
+    model = build("DQN")
+    # A sampler whose states overflow the input estimators: every update is refused.
+    huge = lambda n, g: 3e38 * torch.sign(torch.randn((n, 4), generator=g))  # noqa: E731
+    r = ReliableModel(model, huge, estimator_kwargs=SMALL, rnd_kwargs=SMALL)
+    before = {k: v.clone() for k, v in r.monitor.state_dict().items()}
+    cb = r.callback(batch_size=16, train_freq=8)
+    with pytest.warns(RuntimeWarning, match="ReliabilityCallback skipped an update"):
+        model.learn(128, callback=cb)
+    assert cb.skipped == 128 // (8 * 2) and cb.updates == 0
+    assert all(torch.equal(v, r.monitor.state_dict()[k]) for k, v in before.items())
+    for key, value in plain.policy.state_dict().items():
+        assert torch.equal(value, model.policy.state_dict()[key]), key
+
+
+def test_a_first_batch_of_identical_rows_trains_with_finite_weights():
+    from reliability_wrapper import ReliabilityEstimator
+
+    est = ReliabilityEstimator(4, seed=0)
+    row = torch.tensor([[0.1, -0.2, 0.3, 0.0]])
+    est.update(row.expand(16, 4), torch.randn(16, 4, generator=torch.Generator().manual_seed(0)))
+    assert all(bool(torch.isfinite(t).all()) for t in est.state_dict().values() if t.is_floating_point())

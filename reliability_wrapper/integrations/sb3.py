@@ -20,6 +20,7 @@ Typical use::
 from __future__ import annotations
 
 import os
+import warnings
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -38,7 +39,7 @@ except ImportError as exc:  # pragma: no cover - exercised only without SB3
         "reliability_wrapper.integrations.sb3 needs stable-baselines3: pip install 'reliability-wrapper[sb3]'"
     ) from exc
 
-from .._validation import ReliabilityInputError
+from .._validation import ReliabilityInputError, ReliabilityUpdateError
 from ._sb3_sidecar import load_monitor, monitor_path, monitor_settings, save_monitor, zip_path_of
 from ..monitor import ReliabilityMonitor
 from ..samplers import Sampler, ShellSampler
@@ -181,8 +182,10 @@ class ReliabilityCallback(BaseCallback):
     ``numpy.random.Generator`` seeded from the monitor's seed, so the agent's learning is
     unchanged. Logs ``<term>/reliability/<tap>`` and ``loss/rnd/<tap>`` (:mod:`reliability_wrapper.keys`) through SB3's logger.
     Observations are taken as the agent sees them (normalised under ``VecNormalize``). An
-    update the estimators refuse (:class:`~reliability_wrapper.ReliabilityUpdateError`)
-    propagates and stops ``learn()``, with the agent and the estimators intact.
+    update the estimators refuse (:class:`~reliability_wrapper.ReliabilityUpdateError`: the
+    batch would make their weights non-finite; they are left exactly as before) is skipped,
+    so the agent's ``learn()`` goes on: it is counted in ``skipped``, logged as
+    ``skipped_updates``, and the first one raises a ``RuntimeWarning``.
 
     :param monitor: the monitor built on this agent (see :func:`make_monitor`).
     :param train_freq: calls of ``_on_step`` (vector-env steps) between updates. The default 64
@@ -214,6 +217,7 @@ class ReliabilityCallback(BaseCallback):
         self.gradient_steps, self.learning_starts = gradient_steps, learning_starts
         self.rng = np.random.default_rng([monitor.seed, 0x5B3])
         self.updates = 0
+        self.skipped = 0
         self.last_logs: dict[str, float] = {}
         self._pending = 0
 
@@ -263,9 +267,16 @@ class ReliabilityCallback(BaseCallback):
             batch = self.sample()
             if batch is None:
                 break
-            self.last_logs = self.monitor.update(batch)
-            self.updates += 1
             self._pending -= 1
+            try:
+                self.last_logs = self.monitor.update(batch)
+            except ReliabilityUpdateError as exc:  # refused: the estimators are exactly as before
+                self.skipped += 1
+                self.logger.record("skipped_updates", self.skipped)
+                if self.skipped == 1:
+                    warnings.warn(f"ReliabilityCallback skipped an update (counted in .skipped): {exc}", RuntimeWarning, stacklevel=2)
+                continue
+            self.updates += 1
             for key, value in self.last_logs.items():
                 self.logger.record_mean(key, value)
         return True
