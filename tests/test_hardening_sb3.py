@@ -169,11 +169,3 @@ def test_callback_skips_refused_updates_counts_and_warns_and_the_agent_learns_as
     for key, value in plain.policy.state_dict().items():
         assert torch.equal(value, model.policy.state_dict()[key]), key
 
-
-def test_a_first_batch_of_identical_rows_trains_with_finite_weights():
-    from reliability_wrapper import ReliabilityEstimator
-
-    est = ReliabilityEstimator(4, seed=0)
-    row = torch.tensor([[0.1, -0.2, 0.3, 0.0]])
-    est.update(row.expand(16, 4), torch.randn(16, 4, generator=torch.Generator().manual_seed(0)))
-    assert all(bool(torch.isfinite(t).all()) for t in est.state_dict().values() if t.is_floating_point())

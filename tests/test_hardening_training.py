@@ -250,3 +250,10 @@ def test_torchrl_loss_update_is_guarded_and_restores_everything():
     assert_same(before, snapshot(mon))
     assert torch.equal(mon.sampler.mean, sampler["mean"]) and mon.sampler.count == sampler["count"]
     assert all_finite(mon)
+
+
+def test_a_first_batch_of_identical_rows_trains_with_finite_weights():
+    est = ReliabilityEstimator(4, seed=0)
+    row = torch.tensor([[0.1, -0.2, 0.3, 0.0]])
+    est.update(row.expand(16, 4), 5 * torch.randn(16, 4, generator=torch.Generator().manual_seed(0)))
+    assert all(bool(torch.isfinite(t).all()) for t in est.state_dict().values() if t.is_floating_point())
