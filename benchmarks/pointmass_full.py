@@ -30,7 +30,7 @@ import torch
 from reliability_wrapper import BoxSampler, ReliabilityMonitor, ReliabilitySwitch, by_reliability, by_rnd
 from reliability_wrapper.pointmass import OBS_DIM, ConsistentStateSampler, grid_starts, ring_starts
 from reliability_wrapper.pointmass import RolloutResult, rollout, score_map
-from reliability_wrapper.integrations.mlflow import DEFAULT_TRACKING_URI, RunLogger
+from reliability_wrapper.integrations.mlflow import DEFAULT_TRACKING_URI, RunLogger, log_comparison
 from reliability_wrapper.metrics import auroc, goal_ratio_by_bin, spearman
 from reliability_wrapper.pointmass import inside_arena, on_ring, outside_arena
 
@@ -339,6 +339,10 @@ def log_to_mlflow(logger: RunLogger, cfg: Config, seeds: dict[int, SeedResult], 
                 logger.metrics(metrics)
                 for fig in res.figures.get(run, []):
                     logger.artifact(fig, "figures")
+    log_comparison(logger, {  # reliability ("both") over the states visited from the 441 grid starts vs their goal ratio
+        f"seed{seed}/{run}": (float(np.nanmean(g.scores["reliability/both"][g.step_mask])), g.goal_ratio)
+        for seed, res in seeds.items() for run, g in res.grids.items()
+    }, labels=("mean reliability along the grid roll-outs", "goal ratio from the grid starts"))
     flat = {f"{key}": v["mean"] for run, metrics in agg.items() for key, v in metrics.items() if run in ("full",) or key.startswith("switch/")}
     flat.update({f"{run}/{key}/std": v["std"] for run, metrics in agg.items() for key, v in metrics.items()})
     logger.metrics(flat)

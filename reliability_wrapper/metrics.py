@@ -16,9 +16,9 @@ import numpy as np
 class GoalRatio(NamedTuple):
     """Goal ratio per bin of the start score (Fig. 14).
 
-    :param edges: bin edges, ``(k + 1,)``.
-    :param ratios: fraction of episodes that reached the goal per bin, NaN for empty bins.
-    :param counts: episodes per bin.
+    :ivar edges: bin edges, ``(k + 1,)``.
+    :ivar ratios: fraction of episodes that reached the goal per bin, NaN for empty bins.
+    :ivar counts: episodes per bin.
     """
 
     edges: np.ndarray

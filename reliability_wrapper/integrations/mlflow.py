@@ -4,6 +4,13 @@
 The default store is the embedded sqlite file ``sqlite:///mlflow.db`` in the working
 directory (MLflow 3 refuses the plain ``file:`` store), so ``mlflow ui`` run there
 shows the runs; pass a server's ``http://host:port`` to log there instead.
+
+Experiments created here carry MLflow's experiment-kind tag
+(:data:`EXPERIMENT_KIND_TAG` = :data:`TRAINING_KIND`), so the MLflow UI opens them on
+their training runs rather than on its GenAI overview. :func:`log_comparison` puts
+reliability and goal ratio side by side on every child run
+(:data:`COMPARE_RELIABILITY`, :data:`COMPARE_GOAL_RATIO`) and a chart and a table of
+the two across the child runs on the parent run.
 """
 
 from __future__ import annotations
@@ -19,9 +26,36 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
-__all__ = ["DEFAULT_TRACKING_URI", "TrackingUnavailableError", "RunLogger", "check_tracking_uri", "require_mlflow"]
+__all__ = [
+    "COMPARE_GOAL_RATIO",
+    "COMPARE_RELIABILITY",
+    "COMPARISON_ARTIFACTS",
+    "DEFAULT_TRACKING_URI",
+    "EXPERIMENT_KIND_TAG",
+    "TRAINING_KIND",
+    "RunLogger",
+    "TrackingUnavailableError",
+    "check_tracking_uri",
+    "comparison_rows",
+    "comparison_view_key",
+    "comparison_view_path",
+    "log_comparison",
+    "require_mlflow",
+]
 
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
+EXPERIMENT_KIND_TAG = "mlflow.experimentKind"
+"""The experiment tag MLflow 3's UI reads to choose an experiment's landing page."""
+TRAINING_KIND = "custom_model_development"
+"""Its value for model training: the UI opens the experiment on its runs table."""
+COMPARE_RELIABILITY = "compare/reliability"
+"""Child-run metric: the run's mean reliability; it sorts next to :data:`COMPARE_GOAL_RATIO`."""
+COMPARE_GOAL_RATIO = "compare/goal_ratio"
+"""Child-run metric: the run's goal-achievement ratio."""
+COMPARISON_ARTIFACTS = ("comparison/reliability_vs_goal_ratio.png", "comparison/reliability_vs_goal_ratio.md")
+"""What :func:`log_comparison` writes on the parent run."""
+SHARED_VIEW_TAG = "mlflow.sharedViewState."
+"""Prefix of the experiment tags that hold the MLflow UI's shared runs-table views."""
 
 
 class TrackingUnavailableError(RuntimeError):
@@ -106,12 +140,14 @@ class RunLogger:
         client = self.mlflow.tracking.MlflowClient()
         exp = client.get_experiment_by_name(self.experiment)
         if exp is not None:
+            if EXPERIMENT_KIND_TAG not in exp.tags:  # made elsewhere: open it on its runs too
+                client.set_experiment_tag(exp.experiment_id, EXPERIMENT_KIND_TAG, TRAINING_KIND)
             return exp.experiment_id
         location = None
         if self.tracking_uri.startswith("sqlite:///"):  # artifacts beside the database, not in the cwd
             db = Path(self.tracking_uri[len("sqlite:///"):]).resolve()
             location = (db.parent / "mlartifacts").as_uri()
-        return client.create_experiment(self.experiment, artifact_location=location)
+        return client.create_experiment(self.experiment, artifact_location=location, tags={EXPERIMENT_KIND_TAG: TRAINING_KIND})
 
     @contextlib.contextmanager
     def parent(self, params: Mapping[str, Any] | None = None, tags: Mapping[str, str] | None = None) -> Iterator[RunLogger]:
@@ -147,6 +183,162 @@ class RunLogger:
     def json(self, obj: Any, name: str) -> None:
         """Log a JSON-serialisable object as an artifact file."""
         self.mlflow.log_text(json.dumps(obj, indent=2, sort_keys=True, default=float), name)
+
+
+def _check_points(points: Mapping[str, tuple[float, float]], children: Mapping[str, str]) -> None:
+    if not points:
+        raise ValueError("log_comparison needs at least one child run; points is empty")
+    for name, pair in points.items():
+        if name not in children:
+            raise ValueError(f"{name!r} is not a child run of this parent; its children are {sorted(children)}")
+        for what, v in zip(("reliability", "goal ratio"), pair):
+            if not (math.isfinite(float(v)) and 0.0 <= float(v) <= 1.0):
+                raise ValueError(f"{name!r}: {what} must be a finite number in [0, 1], got {v}")
+
+
+def _rows(points: Mapping[str, tuple[float, float]]) -> list[dict[str, Any]]:
+    rows = [{"run": n, "reliability": float(r), "goal_ratio": float(g)} for n, (r, g) in points.items()]
+    return sorted(rows, key=lambda row: (-row["reliability"], row["run"]))
+
+
+def _spearman(rows: list[dict[str, Any]]) -> float:
+    from ..metrics import spearman
+
+    if len(rows) < 3:
+        return math.nan
+    return spearman([r["reliability"] for r in rows], [r["goal_ratio"] for r in rows])
+
+
+def _table(rows: list[dict[str, Any]], labels: tuple[str, str], rho: float) -> str:
+    lines = [f"| run | {labels[0]} | {labels[1]} |", "|---|---|---|"]
+    lines += [f"| {r['run']} | {r['reliability']:.3f} | {r['goal_ratio']:.3f} |" for r in rows]
+    note = f"{rho:.3f}" if math.isfinite(rho) else "n/a (fewer than 3 runs, or a constant column)"
+    return "\n".join(lines) + f"\n\nSpearman rank correlation across the {len(rows)} runs: {note}\n"
+
+
+def _chart(rows: list[dict[str, Any]], labels: tuple[str, str], rho: float, title: str, path: Path) -> Path:
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(7.0, 5.0))
+    ax = fig.add_subplot()
+    groups = sorted({r["run"].rsplit("/", 1)[-1] for r in rows})  # "seed0/full" and "seed1/full" share a colour
+    for i, group in enumerate(groups):
+        pts = [r for r in rows if r["run"].rsplit("/", 1)[-1] == group]
+        ax.scatter([r["reliability"] for r in pts], [r["goal_ratio"] for r in pts], s=45, color=f"C{i % 10}",
+                   marker="os^Dv<>ph*"[(i // 10) % 10], label=group, edgecolor="k", linewidth=0.5)
+    ax.set(xlim=(-0.03, 1.03), ylim=(-0.03, 1.03), xlabel=labels[0], ylabel=labels[1])
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8, loc="best", ncol=2 if len(groups) > 6 else 1)
+    rho_text = f"Spearman {rho:.2f}" if math.isfinite(rho) else "Spearman n/a"
+    ax.set_title(f"{title} ({len(rows)} runs, {rho_text})", fontsize=10)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, format="png", dpi=100, bbox_inches="tight")
+    return path
+
+
+def log_comparison(
+    logger: RunLogger,
+    points: Mapping[str, tuple[float, float]],
+    *,
+    labels: tuple[str, str] = ("mean reliability", "goal ratio"),
+    title: str = "reliability vs goal-achievement ratio",
+) -> list[dict[str, Any]]:
+    """Compare reliability with goal-achievement ratio across the parent run's child runs.
+
+    Each child run named in ``points`` gets :data:`COMPARE_RELIABILITY` and
+    :data:`COMPARE_GOAL_RATIO`, two columns side by side in the MLflow runs table;
+    the parent run gets a scatter chart and a Markdown table
+    (:data:`COMPARISON_ARTIFACTS`) and, from three runs on, the metric
+    ``compare/spearman`` (rank correlation of the two across the runs).
+
+    :param logger: a :class:`RunLogger` whose parent run is open or was opened; the
+        names are those given to :meth:`RunLogger.child`.
+    :param points: child-run name -> ``(reliability, goal ratio)``, both in ``[0, 1]``;
+        logged and tabulated to 4 decimals, so the runs table stays readable.
+    :param labels: axis and column labels for the two numbers.
+    :param title: the chart's title.
+    :return: one row per run (``run``, ``reliability``, ``goal_ratio``), highest reliability first.
+    :raises ValueError: a name that is no child run, or a value that is not a finite number in ``[0, 1]``.
+    """
+    import tempfile
+
+    if logger.parent_id is None:
+        raise RuntimeError("open the parent run first: with logger.parent(): ...")
+    _check_points(points, logger.children)
+    client = logger.mlflow.tracking.MlflowClient(tracking_uri=logger.tracking_uri)
+    rows = _rows({name: (round(float(r), 4), round(float(g), 4)) for name, (r, g) in points.items()})
+    for row in rows:
+        client.log_metric(logger.children[row["run"]], COMPARE_RELIABILITY, row["reliability"])
+        client.log_metric(logger.children[row["run"]], COMPARE_GOAL_RATIO, row["goal_ratio"])
+    rho = _spearman(rows)
+    with tempfile.TemporaryDirectory() as tmp:
+        png, md = (Path(tmp) / Path(a).name for a in COMPARISON_ARTIFACTS)
+        _chart(rows, labels, rho, title, png)
+        md.write_text(_table(rows, labels, rho))
+        for f in (png, md):
+            client.log_artifact(logger.parent_id, str(f), "comparison")
+    if math.isfinite(rho):
+        client.log_metric(logger.parent_id, "compare/spearman", rho)
+    view = comparison_view_key(logger.parent_id)
+    client.set_experiment_tag(logger.experiment_id, SHARED_VIEW_TAG + view, json.dumps(_view_state(logger.parent_id)))
+    path = comparison_view_path(logger.experiment_id, logger.parent_id)
+    note = f"Runs table of this comparison: open `{path}` on the MLflow UI's address.\n\n" + _table(rows, labels, rho)
+    client.set_tag(logger.parent_id, "mlflow.note.content", note)
+    return rows
+
+
+def comparison_view_key(parent_run_id: str) -> str:
+    """The share key of the runs-table view :func:`log_comparison` stores for ``parent_run_id``."""
+    return f"reliability-vs-goal-{parent_run_id}"
+
+
+def _view_state(parent_run_id: str) -> dict[str, Any]:
+    """A shared view of the MLflow UI: the parent's children, most reliable first, the two columns shown."""
+    columns = [f"metrics.`{COMPARE_RELIABILITY}`", f"metrics.`{COMPARE_GOAL_RATIO}`"]
+    return {
+        "searchFilter": f"tags.mlflow.parentRunId = '{parent_run_id}'",
+        "orderByKey": columns[0],
+        "orderByAsc": False,
+        "startTime": "ALL",
+        "lifecycleFilter": "Active",
+        "modelVersionFilter": "All Runs",
+        "datasetsFilter": [],
+        "selectedColumns": columns,
+        "columnOrder": columns,
+        "columnWidths": {c: 170 for c in columns},
+    }
+
+
+def comparison_view_path(experiment_id: str, parent_run_id: str) -> str:
+    """Where the MLflow UI shows the comparison's runs table; append it to the UI's address.
+
+    ``workflowType=machine_learning`` makes MLflow 3.18's UI open on the training runs
+    (its GenAI / Model training switch, remembered per browser, decides otherwise);
+    ``viewStateShareKey`` selects the view :func:`log_comparison` stored on the experiment.
+
+    :param experiment_id: the experiment.
+    :param parent_run_id: the parent run whose children are compared.
+    :return: e.g. ``/#/experiments/1/runs?workflowType=machine_learning&viewStateShareKey=...``.
+    """
+    return f"/#/experiments/{experiment_id}/runs?workflowType=machine_learning&viewStateShareKey={comparison_view_key(parent_run_id)}"
+
+
+def comparison_rows(tracking_uri: str, parent_run_id: str) -> list[dict[str, Any]]:
+    """Read back what :func:`log_comparison` logged: one row per child run that has both metrics.
+
+    :param tracking_uri: the store.
+    :param parent_run_id: the parent run.
+    :return: rows (``run``, ``reliability``, ``goal_ratio``), highest reliability first.
+    """
+    client = require_mlflow().tracking.MlflowClient(tracking_uri=tracking_uri)
+    parent = client.get_run(parent_run_id)
+    children = client.search_runs([parent.info.experiment_id], f"tags.mlflow.parentRunId = '{parent_run_id}'")
+    points = {
+        c.data.tags.get("mlflow.runName", c.info.run_id): (c.data.metrics[COMPARE_RELIABILITY], c.data.metrics[COMPARE_GOAL_RATIO])
+        for c in children
+        if COMPARE_RELIABILITY in c.data.metrics and COMPARE_GOAL_RATIO in c.data.metrics
+    }
+    return _rows(points)
 
 
 def _flat_params(params: Mapping[str, Any], prefix: str = "") -> dict[str, str]:

@@ -1,0 +1,82 @@
+site_name: reliability_wrapper
+site_description: Per-state reliability of deep-RL policies (reference/evaluator networks) beside the RND baseline, for plain torch, stable-baselines3 and TorchRL.
+docs_dir: docs
+site_dir: site
+strict: true
+
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - navigation.top
+    - content.code.copy
+    - search.highlight
+
+markdown_extensions:
+  - admonition
+  - attr_list
+  - md_in_html
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.details
+  - pymdownx.superfences
+  - pymdownx.highlight
+  - pymdownx.arithmatex:
+      generic: true
+
+plugins:
+  - search
+  - mkdocstrings:
+      default_handler: python
+      handlers:
+        python:
+          paths: [.]
+          options:
+            docstring_style: sphinx
+            show_source: false
+            show_root_heading: true
+            show_root_full_path: false
+            members_order: source
+            merge_init_into_class: true
+            separate_signature: true
+            show_signature_annotations: true
+            signature_crossrefs: true
+            filters: ["!^_"]
+
+validation:
+  omitted_files: warn
+  absolute_links: warn
+  unrecognized_links: warn
+  anchors: warn
+
+nav:
+  - Home: index.md
+  - Getting started:
+      - Plain torch: getting-started/torch.md
+      - stable-baselines3: getting-started/sb3.md
+      - TorchRL: getting-started/torchrl.md
+  - User guide:
+      - The method and its readings: method.md
+      - Estimators (reliability and RND): estimator.md
+      - Taps: taps.md
+      - Monitor: monitor.md
+      - Samplers: samplers.md
+      - Switch: switch.md
+      - Switching, measured: switching.md
+      - Guard: guard.md
+      - Exploration bonus: exploration.md
+      - Checkpoints: checkpoints.md
+      - Robustness: robustness.md
+      - The point-mass task: pointmass.md
+      - Far states: far_states.md
+  - Benchmarks:
+      - What they measured: benchmarks.md
+      - Main job summary: pointmass_full_summary.md
+      - Reliability quality: reliability_quality.md
+      - Performance: performance.md
+      - MLflow view: mlflow.md
+  - API reference:
+      - Core: api/core.md
+      - Point-mass task: api/pointmass.md
+      - Integrations: api/integrations.md
