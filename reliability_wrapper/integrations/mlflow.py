@@ -211,7 +211,7 @@ def _spearman(rows: list[dict[str, Any]]) -> float:
 
 def _table(rows: list[dict[str, Any]], labels: tuple[str, str], rho: float) -> str:
     lines = [f"| run | {labels[0]} | {labels[1]} |", "|---|---|---|"]
-    lines += [f"| {r['run']} | {r['reliability']:.3f} | {r['goal_ratio']:.3f} |" for r in rows]
+    lines += [f"| {r['run']} | {r['reliability']:.4f} | {r['goal_ratio']:.4f} |" for r in rows]
     note = f"{rho:.3f}" if math.isfinite(rho) else "n/a (fewer than 3 runs, or a constant column)"
     return "\n".join(lines) + f"\n\nSpearman rank correlation across the {len(rows)} runs: {note}\n"
 
