@@ -20,6 +20,7 @@ import importlib.util
 import json
 import math
 import os
+import tempfile
 import urllib.error
 import urllib.request
 from collections.abc import Iterator, Mapping
@@ -248,8 +249,10 @@ def log_comparison(
     Each child run named in ``points`` gets :data:`COMPARE_RELIABILITY` and
     :data:`COMPARE_GOAL_RATIO`, two columns side by side in the MLflow runs table;
     the parent run gets a scatter chart and a Markdown table
-    (:data:`COMPARISON_ARTIFACTS`) and, from three runs on, the metric
-    ``compare/spearman`` (rank correlation of the two across the runs).
+    (:data:`COMPARISON_ARTIFACTS`), the table again as its description and, from
+    three runs on, the metric ``compare/spearman`` (rank correlation of the two across
+    the runs); the experiment gets a stored runs-table view of these children, most
+    reliable first with the two columns first (:func:`comparison_view_path`).
 
     :param logger: a :class:`RunLogger` whose parent run is open or was opened; the
         names are those given to :meth:`RunLogger.child`.
@@ -260,8 +263,6 @@ def log_comparison(
     :return: one row per run (``run``, ``reliability``, ``goal_ratio``), highest reliability first.
     :raises ValueError: a name that is no child run, or a value that is not a finite number in ``[0, 1]``.
     """
-    import tempfile
-
     if logger.parent_id is None:
         raise RuntimeError("open the parent run first: with logger.parent(): ...")
     _check_points(points, logger.children)
