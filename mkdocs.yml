@@ -3,6 +3,8 @@ site_description: Per-state reliability of deep-RL policies (reference/evaluator
 docs_dir: docs
 site_dir: site
 strict: true
+exclude_docs: |
+  *.py
 
 theme:
   name: material
@@ -43,6 +45,8 @@ plugins:
             show_signature_annotations: true
             signature_crossrefs: true
             filters: ["!^_"]
+            extensions:
+              - docs/griffe_sphinx_roles.py
 
 validation:
   omitted_files: warn

@@ -42,6 +42,7 @@ def test_site_builds_strict_with_api_reference_and_every_nav_page(tmp_path):
     for name in ("ReliabilityEstimator", "ReliabilityMonitor", "save_checkpoint", "by_reliability"):
         assert f'id="reliability_wrapper.' in core and name in core, name
     assert "exactly 0.0 for every finite input" in core  # a docstring sentence, rendered
+    assert ":meth:" not in core and ":class:" not in core  # Sphinx roles became code spans
     integrations = (site / "api" / "integrations" / "index.html").read_text()
     assert "log_comparison" in integrations and "ReliableModel" in integrations and "ReliabilityLoss" in integrations
     assert (site / "figures" / "mlflow_runs.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
