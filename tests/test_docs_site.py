@@ -39,12 +39,14 @@ def test_site_builds_strict_with_api_reference_and_every_nav_page(tmp_path):
                  "mlflow", "method"):
         assert (site / page / "index.html").is_file(), page
     core = (site / "api" / "core" / "index.html").read_text()
-    for name in ("ReliabilityEstimator", "ReliabilityMonitor", "save_checkpoint", "by_reliability"):
-        assert f'id="reliability_wrapper.' in core and name in core, name
+    for obj in ("estimator.ReliabilityEstimator", "monitor.ReliabilityMonitor", "checkpoint.save_checkpoint",
+                "switch.by_reliability", "samplers.ShellSampler"):
+        assert f'id="reliability_wrapper.{obj}"' in core, obj
     assert "exactly 0.0 for every finite input" in core  # a docstring sentence, rendered
     assert ":meth:" not in core and ":class:" not in core  # Sphinx roles became code spans
     integrations = (site / "api" / "integrations" / "index.html").read_text()
-    assert "log_comparison" in integrations and "ReliableModel" in integrations and "ReliabilityLoss" in integrations
+    for obj in ("mlflow.log_comparison", "sb3.ReliableModel", "torchrl.ReliabilityLoss"):
+        assert f'id="reliability_wrapper.integrations.{obj}"' in integrations, obj
     assert (site / "figures" / "mlflow_runs.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 

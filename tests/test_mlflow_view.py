@@ -73,8 +73,8 @@ def test_every_child_has_reliability_and_goal_ratio_side_by_side(quick):
     keys = sorted(children["seed0/full"].data.metrics)
     i = keys.index(COMPARE_GOAL_RATIO)
     assert keys[i + 1] == COMPARE_RELIABILITY
-    untrained = children["seed0/quadrant1"].data.metrics
-    assert untrained[COMPARE_RELIABILITY] > 0.0  # trained estimators: reliability along roll-outs is not 0
+    quadrant = children["seed0/quadrant1"].data.metrics
+    assert quadrant[COMPARE_RELIABILITY] > 0.0  # trained estimators: reliability along roll-outs is not 0
 
 
 @pytest.mark.slow
