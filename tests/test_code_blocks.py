@@ -30,7 +30,7 @@ FENCE = re.compile(r"^```python[ \t]*\n(?P<code>.*?)^```[ \t]*$", re.S | re.M)
 # README's SB3 snippet (a 50,000-step learn and an `obs` it does not define) and its MLflow
 # snippet (a store the reader's own run made) need skip markers, which only the README's
 # owner adds; until then README's blocks are checked by test_readme_quick_start alone.
-README_MARKED = bool(SKIP.search(README.read_text())) if README.exists() else False
+README_MARKED = any(SKIP.search(line) for line in README.read_text().splitlines())
 
 
 @dataclass(frozen=True)
