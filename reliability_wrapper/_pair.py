@@ -14,6 +14,7 @@ block fails, so a refusal by one also undoes the steps the others took before it
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import math
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any
@@ -28,6 +29,10 @@ from .networks import first_parameter
 check_config = check_estimator_config
 
 
+#: ids of the estimators an enclosing :func:`restoring` block will restore on error.
+_COVERED: contextvars.ContextVar[frozenset[int]] = contextvars.ContextVar("reliability_covered", default=frozenset())
+
+
 def _finite(tensors: list[torch.Tensor]) -> bool:
     """Whether every value of every tensor is finite: one fused max-abs over the list, one sync."""
     tensors = [t.detach() for t in tensors if t.is_floating_point() and t.numel()]
@@ -38,34 +43,58 @@ def _finite(tensors: list[torch.Tensor]) -> bool:
 
 
 class _Snapshot:
-    """Copies of an estimator's trained weights, optimiser state and buffers, restorable bit for bit."""
+    """Copies of an estimator's trained weights, optimiser state and buffers, restorable bit for bit.
 
-    def __init__(self, est: PairEstimator) -> None:
+    The copies are packed into one flat tensor per dtype (one ``cat`` instead of a clone per
+    tensor: the snapshot is taken on every update). With ``copy=False`` it only lists the
+    tensors (for the finiteness check) and cannot restore: an enclosing :func:`restoring`
+    block holds the copies.
+    """
+
+    def __init__(self, est: PairEstimator, copy: bool = True) -> None:
         self.est = est
         self.params = [p for g in est.optimizer.param_groups for p in g["params"]]
-        self.weights = [p.detach().clone() for p in self.params]
-        state = est.optimizer.state
-        self.state = {
-            id(p): {k: (v.clone() if isinstance(v, torch.Tensor) else v) for k, v in state[p].items()}
-            for p in self.params
-            if p in state
-        }
         self.buffers = list(est.buffers())  # updates_, running statistics, ...
-        self.buffer_values = [b.detach().clone() for b in self.buffers]
+        self.copied = copy
+        if not copy:
+            return
+        state = est.optimizer.state
+        self.keys = {id(p): list(state[p]) for p in self.params if p in state}
+        self.extra = {(id(p), k): v for p in self.params if p in state for k, v in state[p].items() if not isinstance(v, torch.Tensor)}
+        self.state_tensors = [v for p in self.params if p in state for v in state[p].values() if isinstance(v, torch.Tensor)]
+        self.tensors = [*(p.detach() for p in self.params), *self.state_tensors, *self.buffers]
+        groups: dict[tuple[torch.dtype, torch.device], list[torch.Tensor]] = {}
+        for t in self.tensors:
+            groups.setdefault((t.dtype, t.device), []).append(t)
+        self.packed = {key: torch.cat([t.reshape(-1) for t in ts]) for key, ts in groups.items()}
 
     def restore(self) -> None:
+        if not self.copied:
+            return
         est = self.est
+        offsets = dict.fromkeys(self.packed, 0)
+        values = []
+        for t in self.tensors:
+            key = (t.dtype, t.device)
+            n = t.numel()
+            values.append(self.packed[key][offsets[key] : offsets[key] + n].view(t.shape).clone())
+            offsets[key] += n
+        k = len(self.params)
+        weights, state, buffers = values[:k], values[k : k + len(self.state_tensors)], values[k + len(self.state_tensors) :]
         with torch.no_grad():
-            for p, w in zip(self.params, self.weights):
+            for p, w in zip(self.params, weights):
                 p.copy_(w)
-            for b, v in zip(self.buffers, self.buffer_values):
+            for b, v in zip(self.buffers, buffers):
                 b.copy_(v)
+        it = iter(state)
         for p in self.params:
-            saved = self.state.get(id(p))
-            if saved is None:
+            keys = self.keys.get(id(p))
+            if keys is None:
                 est.optimizer.state.pop(p, None)
-            else:
-                est.optimizer.state[p] = {k: (v.clone() if isinstance(v, torch.Tensor) else v) for k, v in saved.items()}
+                continue
+            est.optimizer.state[p] = {
+                key: self.extra[(id(p), key)] if (id(p), key) in self.extra else next(it) for key in keys
+            }
         est.optimizer.zero_grad(set_to_none=True)
 
 
@@ -73,15 +102,21 @@ class _Snapshot:
 def restoring(estimators: Iterable[PairEstimator]) -> Iterator[None]:
     """The estimators exactly as at entry (weights, optimiser state, buffers) if the block raises.
 
+    Inside the block :func:`guarded_update` copies nothing itself (the block holds the
+    copies), so an error from it must leave the block, as it does in the library.
+
     :param estimators: every estimator the block may change.
     """
     snaps = [_Snapshot(est) for est in estimators]
+    token = _COVERED.set(_COVERED.get() | {id(s.est) for s in snaps})
     try:
         yield
     except BaseException:
         for snap in reversed(snaps):
             snap.restore()
         raise
+    finally:
+        _COVERED.reset(token)
 
 
 def guarded_update(est: PairEstimator, compute: Callable[[], dict[str, torch.Tensor]]) -> dict[str, float]:
@@ -97,7 +132,7 @@ def guarded_update(est: PairEstimator, compute: Callable[[], dict[str, torch.Ten
     :raises ReliabilityUpdateError: if the loss, the gradients, or the weights, optimiser
         state or buffers after the step are not finite; the estimator is then exactly as before.
     """
-    snap = _Snapshot(est)
+    snap = _Snapshot(est, copy=id(est) not in _COVERED.get())
     try:
         return _step(est, compute(), snap)
     except BaseException:
