@@ -9,6 +9,7 @@ numpy-batched env; ``vectorization_mode="sync"`` gives gymnasium's own).
 - :mod:`.vector`: many copies stepped at once; :mod:`.sb3`: an SB3 ``VecEnv`` over it.
 - :mod:`.sampler`: physically consistent irrelevant states for the forget loss.
 - :mod:`.rollout`: grid/ring roll-outs and score maps; :mod:`.regions`: arena masks.
+- :mod:`.sparse`: the sparse-reward variant (``reliability_wrapper/SparsePointMass-v0``).
 - :mod:`.controller`: a hand-written goal-seeking controller; :mod:`.plots`: figures.
 
 Needs gymnasium, numpy and scipy; :mod:`.plots` needs matplotlib, :mod:`.sb3` stable-baselines3.
@@ -37,15 +38,23 @@ from .env import (
 from .regions import inside_arena, on_ring, outside_arena
 from .rollout import RolloutResult, ScoreMap, evaluate_grid, evaluate_ring, rollout, score_map
 from .sampler import ConsistentStateSampler, consistent_frames
+from .sparse import SparsePointMassEnv, SparsePointMassVecEnv
 from .vector import PointMassBatch, PointMassVecEnv
 
 ENV_ID = "reliability_wrapper/PointMassGoal-v0"
+SPARSE_ENV_ID = "reliability_wrapper/SparsePointMass-v0"
 
 if ENV_ID not in registry:
     register(
         id=ENV_ID,
         entry_point="reliability_wrapper.pointmass.env:PointMassGoalEnv",
         vector_entry_point="reliability_wrapper.pointmass.vector:PointMassVecEnv",
+    )
+if SPARSE_ENV_ID not in registry:
+    register(
+        id=SPARSE_ENV_ID,
+        entry_point="reliability_wrapper.pointmass.sparse:SparsePointMassEnv",
+        vector_entry_point="reliability_wrapper.pointmass.sparse:SparsePointMassVecEnv",
     )
 
 
@@ -74,7 +83,10 @@ __all__ = [
     "PointMassGoalEnv",
     "PointMassVecEnv",
     "RolloutResult",
+    "SPARSE_ENV_ID",
     "ScoreMap",
+    "SparsePointMassEnv",
+    "SparsePointMassVecEnv",
     "consistent_frames",
     "decode_observation",
     "evaluate_grid",
