@@ -54,9 +54,9 @@ class Config:
     """seeds per task and bonus, run as 0 .. seeds-1"""
     algo: str = "ppo"
     """agent: ppo (on-policy) or dqn (off-policy)"""
-    steps_sparse_pointmass: int = 30_000
+    steps_sparse_pointmass: int = 25_000
     """environment steps per run on the sparse point-mass task"""
-    steps_mountaincar: int = 50_000
+    steps_mountaincar: int = 40_000
     """environment steps per run on MountainCar-v0"""
     beta_sparse_pointmass: float = 0.01
     """weight of the bonus in the reward on the sparse point-mass task (the same for both bonuses)"""
@@ -121,15 +121,6 @@ def make_env(task: str, n_envs: int, seed: int, cfg: Config) -> Any:
 
         return make_vec_env("MountainCar-v0", n_envs=n_envs, seed=seed)
     raise ValueError(f"unknown task {task!r}; known: {TASKS}")
-
-
-def task_sampler(task: str) -> Any:
-    """Irrelevant states of the reliability bonus: physically consistent point-mass states, or MountainCar's box."""
-    if task == "sparse_pointmass":
-        from reliability_wrapper.pointmass import ConsistentStateSampler
-
-        return ConsistentStateSampler()
-    return None  # the wrapper's default: uniform over MountainCar's bounded observation box
 
 
 def cells(task: str, obs: np.ndarray) -> np.ndarray:
@@ -236,7 +227,7 @@ def run_one(cfg: Config, task: str, bonus: str, seed: int) -> dict[str, Any]:
     rec = _recorder(task, make_env(task, cfg.n_envs, seed, cfg), max(budget // cfg.curve_points, cfg.n_envs))
     venv = rec
     if bonus != "none":
-        venv = ExplorationBonusVecEnv(rec, bonus, cfg.beta(task), sampler=task_sampler(task), seed=seed,
+        venv = ExplorationBonusVecEnv(rec, bonus, cfg.beta(task), seed=seed,
                                       estimator_kwargs={"hidden": cfg.hidden, "out_features": cfg.out_features})
     model = make_agent(cfg, venv, seed)
     model.learn(budget)

@@ -29,7 +29,7 @@ from ._validation import as_batch
 from .estimator import ReliabilityEstimator
 from .keys import RELIABILITY, RND
 from .rnd import RNDEstimator
-from .samplers import as_sampler, draw
+from .samplers import ShellSampler, as_sampler, draw, observe
 from .types import SamplerLike
 
 __all__ = ["BONUS_KINDS", "ExplorationBonus", "RunningMeanStd"]
@@ -81,7 +81,8 @@ class ExplorationBonus(nn.Module):
     :param kind: ``"reliability"`` (bonus ``1 - reliability``, in ``[0, 1]``) or ``"rnd"``
         (normalised prediction error, in ``[0, reward_clip]``).
     :param sampler: irrelevant-state sampler of the reliability estimator's forget loss, in raw
-        observation space (required for ``"reliability"``, unused for ``"rnd"``).
+        observation space; default a :class:`~reliability_wrapper.samplers.ShellSampler` fitted to
+        the trained observations (unused for ``"rnd"``).
     :param estimator_kwargs: keyword arguments of the estimator (``hidden``, ``lr``, ...).
     :param normalize_obs: z-score observations with running statistics; ``None`` = yes, unless the
         estimator standardises its inputs itself.
@@ -110,12 +111,7 @@ class ExplorationBonus(nn.Module):
         kwargs = {"seed": int(seed), **dict(estimator_kwargs or {})}
         self.kind = kind
         if kind == RELIABILITY:
-            if sampler is None:
-                raise ValueError(
-                    "the reliability bonus needs sampler= (irrelevant states for its forget loss), e.g. "
-                    "BoxSampler(low, high) over the observation box or GaussianSampler.fit(observations)"
-                )
-            self.sampler = as_sampler(sampler)
+            self.sampler = as_sampler(sampler) if sampler is not None else ShellSampler((int(in_features),))
             self.estimator: ReliabilityEstimator | RNDEstimator = ReliabilityEstimator(in_features, **kwargs)
         else:
             self.sampler = None
@@ -194,9 +190,11 @@ class ExplorationBonus(nn.Module):
         return (errors.to(torch.float64) / self.err_rms.std()).clamp(0.0, self.reward_clip).to(errors.dtype)
 
     def _inputs(self, obs: Any) -> tuple[torch.Tensor, ...]:
-        x = self._prepare(self._rows(obs, "trained"))
+        raw = self._rows(obs, "trained")
+        x = self._prepare(raw)
         if self.kind == RND:
             return (x,)
+        observe(self.sampler, raw)  # samplers fitted to the trained observations (ShellSampler)
         irrelevant = draw(self.sampler, x.shape[0], self.generator).to(device=x.device, dtype=x.dtype)
         return x, self._prepare(self._rows(irrelevant, "irrelevant"))
 

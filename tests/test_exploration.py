@@ -11,18 +11,17 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import VecEnvWrapper
 
-from reliability_wrapper import BoxSampler, ReliabilityInputError
+from reliability_wrapper import ReliabilityInputError
 from reliability_wrapper.exploration import ExplorationBonus
 from reliability_wrapper.integrations.sb3_exploration import ExplorationBonusVecEnv, ExplorationLogCallback, find_bonus_env
 from reliability_wrapper.pointmass import SPARSE_ENV_ID, ConsistentStateSampler, SparsePointMassEnv, SparsePointMassVecEnv
 from reliability_wrapper.pointmass.sb3 import PointMassSB3VecEnv
 
-BOX = BoxSampler([-1.2, -0.07], [0.6, 0.07])
 KINDS = ["reliability", "rnd"]
 
 
 def make_bonus(kind: str, seed: int = 0) -> ExplorationBonus:
-    return ExplorationBonus(2, kind, BOX if kind == "reliability" else None, seed=seed)
+    return ExplorationBonus(2, kind, seed=seed)  # reliability: the default ShellSampler
 
 
 # -- the core bonus ---------------------------------------------------------------
@@ -62,8 +61,6 @@ def test_bonus_is_lower_on_the_states_it_trained_on(kind):
 def test_bad_arguments_and_inputs_are_refused():
     with pytest.raises(ValueError, match="kind must be one of"):
         ExplorationBonus(2, "curiosity")
-    with pytest.raises(ValueError, match="needs sampler="):
-        ExplorationBonus(2, "reliability")
     with pytest.raises(ReliabilityInputError, match="NaN or inf"):
         make_bonus("rnd").bonus(torch.tensor([[float("nan"), 0.0]]))
     with pytest.raises(ReliabilityInputError, match="features"):
@@ -161,8 +158,10 @@ def test_episode_returns_are_split_into_extrinsic_and_intrinsic():
 def test_wrapper_refuses_bad_arguments():
     with pytest.raises(ValueError, match="beta"):
         ExplorationBonusVecEnv(mountaincar(n=1), "rnd", beta=-1.0)
-    with pytest.raises(ValueError, match="unbounded"):
-        ExplorationBonusVecEnv(PointMassSB3VecEnv(SparsePointMassVecEnv(2)), "reliability")
+    with pytest.raises(TypeError, match="Box observation space"):
+        ExplorationBonusVecEnv(make_vec_env(lambda: gym.wrappers.TransformObservation(
+            gym.make("MountainCar-v0"), lambda o: int(o[0] > 0), gym.spaces.Discrete(2)), n_envs=1), "rnd")
+    assert ExplorationBonusVecEnv(PointMassSB3VecEnv(SparsePointMassVecEnv(2)), "reliability").bonus.in_features == 20
     with pytest.raises(ValueError, match="train_freq"):
         ExplorationBonusVecEnv(mountaincar(n=1), "rnd", train_freq=0)
     venv = ExplorationBonusVecEnv(PointMassSB3VecEnv(SparsePointMassVecEnv(2)), "reliability", sampler=ConsistentStateSampler())

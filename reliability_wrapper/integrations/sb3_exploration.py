@@ -38,7 +38,7 @@ except ImportError as exc:  # pragma: no cover - exercised only without SB3
 
 from ..exploration import ExplorationBonus
 from ..keys import INPUT, flat_key
-from ..samplers import BoxSampler
+from ..samplers import ShellSampler
 from ..types import SamplerLike
 
 __all__ = ["ExplorationBonusVecEnv", "ExplorationLogCallback", "find_bonus_env"]
@@ -51,16 +51,6 @@ def _width(space: Any) -> int:
     return int(np.prod(shape))
 
 
-def _default_sampler(space: Any) -> BoxSampler:
-    try:
-        return BoxSampler.from_space(space)
-    except ValueError as exc:
-        raise ValueError(
-            "the observation space is unbounded, so no default irrelevant-state sampler exists; pass sampler= "
-            "(e.g. GaussianSampler.fit(observations) or a task's own sampler)"
-        ) from exc
-
-
 class ExplorationBonusVecEnv(VecEnvWrapper):
     """Add ``beta * bonus`` to every reward and train the bonus's estimator on the visited states.
 
@@ -68,8 +58,8 @@ class ExplorationBonusVecEnv(VecEnvWrapper):
     :param bonus: ``"reliability"`` (``1 - reliability``, in ``[0, 1]``) or ``"rnd"`` (normalised
         error, in ``[0, reward_clip]``); or a ready :class:`ExplorationBonus`.
     :param beta: weight of the bonus in the reward (>= 0).
-    :param sampler: irrelevant states for the reliability estimator; default uniform over the
-        observation box when it is bounded.
+    :param sampler: irrelevant states for the reliability estimator; default the library's
+        :class:`~reliability_wrapper.samplers.ShellSampler` for the observation space, fitted to the visited states.
     :param train_freq: wrapper steps (one per ``VecEnv.step``) between two training rounds.
     :param gradient_steps: estimator updates per round.
     :param batch_size: observations per update, drawn from the wrapper's buffer.
@@ -108,7 +98,7 @@ class ExplorationBonusVecEnv(VecEnvWrapper):
             self.bonus = bonus
         else:
             if bonus == "reliability" and sampler is None:
-                sampler = _default_sampler(venv.observation_space)
+                sampler = ShellSampler.from_space(venv.observation_space)
             self.bonus = ExplorationBonus(width, bonus, sampler, seed=seed, **bonus_kwargs)
         self.kind = self.bonus.kind
         self.beta = float(beta)

@@ -9,7 +9,7 @@ unchanged, under ``"extrinsic_reward"``. Like ``RNDTransform`` it scores under `
 updates its running statistics only in training mode; :class:`ExplorationBonusLoss` trains the
 same estimator from replay samples (``("next", "observation")``)::
 
-    bonus = ExplorationBonusTransform("reliability", in_features=4, sampler=BoxSampler(low, high), beta=0.1)
+    bonus = ExplorationBonusTransform("reliability", in_features=2, beta=0.1)
     env = TransformedEnv(GymEnv("MountainCar-v0"), bonus)
     loss = ExplorationBonusLoss(bonus)
     for data in collector:
@@ -49,7 +49,8 @@ class ExplorationBonusTransform(Transform):
     :param in_keys: where the observation is read; default ``["observation"]``.
     :param out_keys: where the bonus is written; default ``["intrinsic_reward"]``.
     :param in_features: observation width, for a bonus built here.
-    :param sampler: irrelevant states of the reliability estimator (raw observation space).
+    :param sampler: irrelevant states of the reliability estimator (raw observation space); default
+        a :class:`~reliability_wrapper.samplers.ShellSampler` fitted to the trained observations.
     :param beta: weight of the bonus added to ``reward_key``; 0 writes the bonus only, as ``RNDTransform``.
     :param reward_key: the env's reward key.
     :param bonus_kwargs: more keyword arguments of :class:`ExplorationBonus` (``estimator_kwargs``, ``seed``, ...).
