@@ -1,5 +1,8 @@
 """Exploration bonuses: the core bonus, the SB3 wrapper (PPO and DQN), and the sparse point-mass task."""
 
+import subprocess
+import sys
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -25,6 +28,15 @@ def make_bonus(kind: str, seed: int = 0) -> ExplorationBonus:
 
 
 # -- the core bonus ---------------------------------------------------------------
+def test_core_bonus_imports_torch_only():
+    code = (
+        "import sys, reliability_wrapper.exploration\n"
+        "print(','.join(sorted(m for m in sys.modules if m.split('.')[0] in "
+        "{'gymnasium', 'stable_baselines3', 'torchrl', 'tensordict', 'mlflow', 'matplotlib', 'scipy'})))\n"
+    )
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() == ""
+
+
 def test_reliability_bonus_is_exactly_one_before_training():
     bonus, score = make_bonus("reliability").bonus(torch.randn(64, 2))
     assert torch.equal(bonus, torch.ones(64)) and torch.equal(score, torch.zeros(64))

@@ -10,7 +10,7 @@ from torchrl.envs.utils import check_env_specs
 from reliability_wrapper import BoxSampler
 from reliability_wrapper.exploration import ExplorationBonus
 from reliability_wrapper.integrations.torchrl_exploration import ExplorationBonusLoss, ExplorationBonusTransform
-from reliability_wrapper.pointmass import ConsistentStateSampler, SparsePointMassVecEnv
+from reliability_wrapper.pointmass import SparsePointMassVecEnv
 
 BOX = BoxSampler([-1.2, -0.07], [0.6, 0.07])
 KINDS = ["reliability", "rnd"]
@@ -28,7 +28,7 @@ def test_check_env_specs_passes(kind, beta):
 
 def test_check_env_specs_on_the_batched_sparse_task():
     env = GymWrapper(SparsePointMassVecEnv(4), device="cpu")
-    t = ExplorationBonusTransform("reliability", in_features=20, sampler=ConsistentStateSampler(), beta=0.01)
+    t = ExplorationBonusTransform("reliability", in_features=20, beta=0.01)  # the default ShellSampler
     check_env_specs(TransformedEnv(env, t))
 
 
