@@ -37,6 +37,8 @@ except ImportError as exc:  # pragma: no cover - exercised only without TorchRL
         "reliability_wrapper.integrations.torchrl needs torchrl and tensordict: pip install 'reliability-wrapper[torchrl]'"
     ) from exc
 
+from .._pair import guarded_step
+from .._validation import ReliabilityInputError
 from ..keys import BOTH, LOSS, RELIABILITY, RND, nested_key
 from ..monitor import ReliabilityMonitor
 from ..samplers import ShellSampler, observe
@@ -208,7 +210,10 @@ class ReliabilityLoss(LossModule):
         if obs is None:
             keys = list(tensordict.keys(True))
             raise KeyError(f"no {self.observation_key!r} in the sample (keys: {keys}); pass observation_key=")
-        return obs.reshape(-1, *obs.shape[tensordict.batch_dims:])
+        obs = obs.reshape(-1, *obs.shape[tensordict.batch_dims:])
+        if obs.shape[0] == 0:
+            raise ReliabilityInputError(f"{self.observation_key!r}: an update needs a non-empty replay sample, got an empty one")
+        return obs
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Loss terms of one replay batch; also ``("reliability", <tap>)``, the batch's mean (detached).
@@ -219,7 +224,7 @@ class ReliabilityLoss(LossModule):
         monitor = self.monitor
         obs = self._observations(tensordict)
         observe(monitor.sampler, obs)
-        irrelevant = monitor.sampler(obs.shape[0], monitor.generator).to(device=obs.device, dtype=obs.dtype)
+        irrelevant = monitor.irrelevant_like(obs)
         feats = monitor.features(torch.cat([obs, irrelevant]))
         n, out = obs.shape[0], {}
         for name, est in monitor.reliability.items():
@@ -236,14 +241,11 @@ class ReliabilityLoss(LossModule):
 
         :return: the loss terms (and trained-state reliabilities) as floats.
         """
-        losses = self(tensordict)
         ests = [*self.monitor.reliability.values(), *self.monitor.rnd.values()]
-        for est in ests:
-            est.optimizer.zero_grad(set_to_none=True)
-        sum(losses[k] for k in self.out_keys).backward()
-        for est in ests:
-            est.optimizer.step()
-            est.updates_ += 1
+        with self.monitor.transaction():  # forward folds statistics: all of it is undone on a refusal
+            losses = self(tensordict)
+            for est, key in zip(ests, self.out_keys):
+                guarded_step(est, {"loss": losses[key]})
         return {"/".join(k): float(v.detach()) for k, v in losses.items(include_nested=True, leaves_only=True)}
 
 
@@ -301,7 +303,7 @@ class ReliabilitySwitchModule(TensorDictModuleBase):
             runs.append(td)
             outputs.append(scores)
         values = self.criterion(outputs)
-        index = choose(values)
+        index = choose(values, (flat.shape[0], len(self.policies)))
         rows = torch.arange(flat.shape[0], device=index.device)
         for key in self.copy_keys:
             stacked = torch.stack([td.get(key) for td in runs])  # (N, batch, ...)
