@@ -1,7 +1,7 @@
 """Far states: does reliability read 0 far from every state a policy was trained on?
 
     python benchmarks/far_ood.py          # 5 agents x 3 seeds, the library's estimator (about 15 minutes on 2 cores)
-    python benchmarks/far_ood.py --seeds 1 --designs default paper paper+box z z+gausswave z+factor z+factor+gausswave default+gausswave
+    python benchmarks/far_ood.py --seeds 1 --designs default paper paper+box z z+gausswave z+factor_in_loss z+factor_in_loss+gausswave
     python benchmarks/far_ood.py --quick  # tiny budgets, 1 seed (a smoke run, numbers meaningless)
 
 Harness. Each agent (point-mass DQN with SB3 and with TorchRL, PPO on CartPole-v1 and on
@@ -55,16 +55,16 @@ LIMIT_MEAN, LIMIT_AUROC = 0.05, 0.99
 #: Estimator designs: keyword arguments of ReliabilityEstimator, plus two of the monitor:
 #: "sampler" ("box": uniform on the observation box, bounded spaces only) and "input_factor"
 #: (the input tap's far-state factor on every tap; on by default). "default" is the library's:
-#: z-scored inputs, softsign, the far-state factor on every tap and the input's on all taps.
+#: the paper's networks on raw inputs, the far-state factor on every tap's score (not in the
+#: loss) and the input tap's on all taps.
 DESIGNS: dict[str, dict[str, Any]] = {
     "default": {},
-    "paper": {"standardize": False, "far_decay": None},
-    "paper+box": {"standardize": False, "far_decay": None, "sampler": "box"},
-    "z": {"far_decay": None},
-    "z+gausswave": {"far_decay": None, "activation": "gausswave", "later_bias": False},
-    "z+factor": {"input_factor": False},
-    "z+factor+gausswave": {"input_factor": False, "activation": "gausswave", "later_bias": False},
-    "default+gausswave": {"activation": "gausswave", "later_bias": False},
+    "paper": {"far_decay": None},
+    "paper+box": {"far_decay": None, "sampler": "box"},
+    "z": {"standardize": True, "far_decay": None},
+    "z+gausswave": {"standardize": True, "far_decay": None, "activation": "gausswave", "later_bias": False},
+    "z+factor_in_loss": {"standardize": True, "far_in_loss": True},
+    "z+factor_in_loss+gausswave": {"standardize": True, "far_in_loss": True, "activation": "gausswave", "later_bias": False},
 }
 MONITOR_KEYS = ("sampler", "input_factor")
 

@@ -66,6 +66,8 @@ class Setting:
     """p of Eq. 18"""
     forget_weight: float = 1.0
     """weight of the forget loss (Eq. 16)"""
+    estimator: str = "default"
+    """far-state design (docs/far_states.md): a key of ESTIMATORS (default: the library's)"""
 
 
 BASE = Setting()
@@ -90,7 +92,13 @@ STUDY: dict[str, Setting] = {
     "p=2+lam=1e-3": dataclasses.replace(BASE, p=2.0, lam=1e-3),
     "forget=0.5": dataclasses.replace(BASE, forget_weight=0.5),
     "forget=2": dataclasses.replace(BASE, forget_weight=2.0),
+    "base+paper_estimator": dataclasses.replace(BASE, estimator="paper"),
+    "size=8-8x4+paper_estimator": dataclasses.replace(BASE, hidden=(8, 8), out=4, estimator="paper"),
+    "size=8-8x4+z_estimator": dataclasses.replace(BASE, hidden=(8, 8), out=4, estimator="z"),
 }
+ESTIMATORS = {"default": {}, "paper": {"far_decay": None}, "z": {"standardize": True, "far_decay": None},
+              "z_factor_in_loss": {"standardize": True, "far_in_loss": True}}
+"""keyword arguments of ReliabilityEstimator per ``Setting.estimator``"""
 """The study: one choice changed from ``base`` at a time (plus a few extras)."""
 EXTRAS = ("sampler=consistent_wide", "size=16-16x4", "size=8-8x4+updates=1800", "size=32x8+updates=1800")
 """Settings measured once but left out of the default run, to keep it near 10 minutes on 2 busy cores."""
@@ -245,7 +253,7 @@ def build_monitor(agent: Agent, setting: Setting, seed: int) -> ReliabilityMonit
     from reliability_wrapper.integrations.sb3 import make_monitor
 
     sizes = {"hidden": setting.hidden, "out_features": setting.out}
-    est = {**sizes, "lam": setting.lam, "p": setting.p, "forget_weight": setting.forget_weight}
+    est = {**sizes, "lam": setting.lam, "p": setting.p, "forget_weight": setting.forget_weight, **ESTIMATORS[setting.estimator]}
     return make_monitor(agent.model, make_sampler(setting.sampler, agent.obs), estimator_kwargs=est, rnd_kwargs=sizes, seed=seed)
 
 

@@ -14,7 +14,7 @@ from .estimator import ReliabilityEstimator
 from .monitor import MonitorOutput, ReliabilityMonitor
 from .networks import mlp
 from .rnd import RNDEstimator
-from .samplers import BoxSampler, GaussianSampler, MixtureSampler, Sampler
+from .samplers import BoxSampler, GaussianSampler, MixtureSampler, Sampler, ShellSampler
 from .switch import ReliabilitySwitch, SwitchOutput, by_max_q, by_reliability, by_rnd, greedy
 from .taps import Tap, TapError, TapSet, TapSpec, input_of, output_of
 
@@ -30,6 +30,7 @@ __all__ = [
     "ReliabilityMonitor",
     "ReliabilitySwitch",
     "Sampler",
+    "ShellSampler",
     "SwitchOutput",
     "Tap",
     "TapError",

@@ -1,8 +1,9 @@
 """The reference/evaluator reliability estimator of Yoshioka & Hashimoto (Eqs. 14-18).
 
 Sign convention: **reliability is larger for more trustworthy states** and lies in
-``[0, 1]``: 0 = never trained here (exactly 0 before the first update), toward 1 =
-well trained.
+``[0, 1]``: 0 = never trained here (exactly 0 before the first update, and going to 0
+far from every trained state after it), toward 1 = well trained. The far-state design
+(running z-scores and the far-state factor) is described in ``docs/far_states.md``.
 """
 
 from __future__ import annotations
@@ -71,12 +72,16 @@ def softsign_distance(reference_out: torch.Tensor, evaluator_out: torch.Tensor, 
 class ReliabilityEstimator(PairEstimator):
     """Reliability of a policy per state, from a frozen reference and a trained evaluator.
 
-    Reliability (Eq. 14): ``softsign(|Ref(s) - Evalu(s)|)``, **higher = more
-    trustworthy**, in ``[0, 1]``. The evaluator starts as an exact copy of the
-    reference, so reliability is exactly 0.0 for every finite input until the
-    first :meth:`update`. Training (Eq. 17 + Eq. 18) raises it on trained states,
+    Reliability: ``factor(z) * softsign(mean |Ref(z) - Evalu(z)|)`` (Eq. 14 on z-scored
+    inputs ``z = (s - mean) / std``, with running statistics of the trained states),
+    **higher = more trustworthy**, in ``[0, 1]``. The far-state factor is 1 where ``z``
+    is as far from 0 as trained states get and decays to 0 beyond, so reliability goes
+    to 0 far from every trained state by construction. The evaluator starts as an exact
+    copy of the reference, so reliability is exactly 0.0 for every finite input until
+    the first :meth:`update`. Training (Eq. 17 + Eq. 18) raises it on trained states,
     lowers it on generated irrelevant states, and keeps the evaluator near the
-    reference with ``lam / p * sum |theta_e - theta_r|^p``.
+    reference with ``lam / p * sum |theta_e - theta_r|^p``. ``standardize=False,
+    far_decay=None`` is the paper's estimator exactly.
 
     :param in_features: width of the states (or features) to score.
     :param hidden: hidden widths of the default MLP (softsign hidden layers, linear output);
@@ -90,12 +95,14 @@ class ReliabilityEstimator(PairEstimator):
     :param forget_weight: weight of the forget loss (Eq. 16) relative to Eq. 15; 1.0 is the paper.
     :param activation: hidden activation of the default MLP.
     :param later_bias: whether the default MLP's layers after the first have biases.
-    :param standardize: feed both networks ``(x - mean) / std`` with running statistics of the
-        trained states (:class:`~reliability_wrapper.standardizer.RunningStandardizer`, kept
-        in ``state_dict`` and checkpoints); a user ``network`` reads the standardised rows too.
-    :param far_decay: multiply the score by the far-state factor of that decay rate, which
-        vanishes far from the trained states by construction (needs ``standardize``);
-        ``None`` turns it off.
+    :param standardize: feed both networks ``(x - mean) / std`` instead of ``x``, with the running
+        statistics of the trained states (a user ``network`` too); off by default (the paper's).
+    :param far_decay: multiply the score by the far-state factor of that decay rate, computed
+        from the running statistics (:class:`~reliability_wrapper.standardizer.RunningStandardizer`,
+        kept in ``state_dict`` and checkpoints); it vanishes far from the trained states by
+        construction. ``None`` turns it off.
+    :param far_in_loss: train on the factored score too (by default the loss is the paper's,
+        on the networks' distance alone, and the factor applies to scoring only).
     :param stats_momentum: update rate of the running statistics once warmed up.
     :param seed: seed of the default MLP's initialisation; ``None`` draws one from torch's
         global generator. Construction never changes torch's global random stream otherwise.
@@ -116,8 +123,9 @@ class ReliabilityEstimator(PairEstimator):
         forget_weight: float = 1.0,
         activation: str = "softsign",
         later_bias: bool = True,
-        standardize: bool = True,
+        standardize: bool = False,
         far_decay: float | None = 2.0,
+        far_in_loss: bool = False,
         stats_momentum: float = 0.01,
         seed: int | None = None,
     ) -> None:
@@ -129,8 +137,8 @@ class ReliabilityEstimator(PairEstimator):
             raise ValueError(f"p must be > 0, got {p}")
         if forget_weight < 0:
             raise ValueError(f"forget_weight must be >= 0, got {forget_weight}")
-        if far_decay is not None and not standardize:
-            raise ValueError("far_decay needs standardize=True (the factor is computed from the z-scores)")
+        if far_decay is not None and not far_decay > 0:
+            raise ValueError(f"far_decay must be > 0 or None, got {far_decay}")
         self.seed = resolve_seed(seed)
         custom = network is not None
         if network is None:
@@ -140,10 +148,13 @@ class ReliabilityEstimator(PairEstimator):
         self.reference = copy.deepcopy(network)
         self.evaluator = copy.deepcopy(network)
         self.reference.requires_grad_(False)
+        needs_stats = standardize or far_decay is not None
         self.standardizer = (
-            RunningStandardizer(in_features, momentum=stats_momentum, decay=far_decay or 1.0) if standardize else None
+            RunningStandardizer(in_features, momentum=stats_momentum, decay=far_decay or 1.0) if needs_stats else None
         )
+        self.standardize = bool(standardize)
         self.far_decay = None if far_decay is None else float(far_decay)
+        self.far_in_loss = bool(far_in_loss)
         self._finish(in_features, lr)
         self.config: dict[str, Any] = {
             "in_features": in_features,
@@ -157,6 +168,7 @@ class ReliabilityEstimator(PairEstimator):
             "later_bias": bool(later_bias),
             "standardize": bool(standardize),
             "far_decay": self.far_decay,
+            "far_in_loss": self.far_in_loss,
             "stats_momentum": float(stats_momentum),
             "seed": self.seed,
             "custom_network": type(network).__name__ if custom else None,
@@ -167,27 +179,31 @@ class ReliabilityEstimator(PairEstimator):
         """What both networks read, and the far-state factor per row.
 
         :param x: validated ``(batch, in_features)`` rows.
-        :return: ``(z, factor)``: the standardised rows (``x`` itself without ``standardize``)
-            and the ``(batch,)`` factor in ``[0, 1]`` (``None`` without ``far_decay``).
+        :return: ``(inputs, factor)``: what the networks read (the standardised rows with
+            ``standardize``, else ``x``) and the ``(batch,)`` factor in ``[0, 1]`` (``None``
+            without ``far_decay``).
         """
         if self.standardizer is None:
             return x, None
         z = self.standardizer(x)
-        return z, (self.standardizer.factor(z) if self.far_decay is not None else None)
+        return (z if self.standardize else x), (self.standardizer.factor(z) if self.far_decay is not None else None)
 
     def score(self, x: torch.Tensor, *, train: bool = False) -> torch.Tensor:
-        """``factor(x) * softsign(mean |Ref(z) - Evalu(z)|)`` per row of validated ``x``.
+        """``factor(x) * softsign(mean |Ref(u) - Evalu(u)|)`` per row of validated ``x``.
+
+        ``u`` is ``x``, or its z-scores with ``standardize``.
 
         :param x: validated ``(batch, in_features)`` rows.
-        :param train: use the one-sided sub-gradient at 0 (for the loss).
+        :param train: the loss's score: the one-sided sub-gradient at 0, and the factor only
+            with ``far_in_loss``.
         :return: ``(batch,)`` reliabilities in ``[0, 1]``.
         """
-        z, factor = self.prepare(x)
-        rel = softsign_distance(self.reference(z), self.evaluator(z), train=train)
-        return rel if factor is None else rel * factor
+        u, factor = self.prepare(x)
+        rel = softsign_distance(self.reference(u), self.evaluator(u), train=train)
+        return rel if factor is None or (train and not self.far_in_loss) else rel * factor
 
     def observe(self, trained: torch.Tensor) -> None:
-        """Fold validated trained rows into the running statistics (no-op without ``standardize``)."""
+        """Fold validated trained rows into the running statistics (no-op without any)."""
         if self.standardizer is not None:
             self.standardizer.update(trained)
 

@@ -18,6 +18,14 @@ stacked so that
   (bias_b - bias_a)``, one ``baddbmm`` for all pairs (``addmm`` for one), with the multiply-adds of the
   two separate output layers and no more.
 
+Reliability estimators that z-score their inputs (``standardize``, the default) are
+fused on centred inputs: each tap's features minus its reliability standardizer's mean
+(centring first keeps the rounding of ``x - mean`` as unfused); the reliability
+networks' first-layer weights are divided by the standardizer's ``std``, and every other
+network of the tap gets ``W @ mean`` added to its first-layer bias. The far-state factor
+(per row, from the same centred input) then multiplies each reliability, and the
+``gate`` tap's factor multiplies every other tap's (``docs/far_states.md``).
+
 Small batches are bound by dispatch, so up to ``stack_rows`` (512) rows all taps go
 through a single group (block-diagonal first layer: some wasted multiply-adds, half the
 ops; measured faster up to 256 rows on a 2-core CPU); larger batches use one group per
@@ -110,8 +118,14 @@ def _bias(layer: nn.Linear) -> torch.Tensor:
 
 
 def standardizer_of(est: nn.Module) -> nn.Module | None:
-    """The running standardizer of a reliability estimator, if it has one."""
-    return getattr(est, "standardizer", None)
+    """The running standardizer of a reliability estimator whose networks read z-scores, if any."""
+    return getattr(est, "standardizer", None) if getattr(est, "standardize", False) else None
+
+
+def _factor(est: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """The far-state factor of ``est`` per row of ``x`` (centred already when its networks read z-scores)."""
+    std = est.standardizer
+    return std.factor((x if standardizer_of(est) is not None else x - std.mean) / std.std())
 
 
 def _first_layer(pair: _Pair, net: list[nn.Linear], centre: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -153,7 +167,7 @@ class _Group:
         # contiguous, so bias adds and reductions run along long rows and no reshape copies
         w1 = torch.zeros(2 * p * h1, total, dtype=ref.dtype, device=ref.device)
         b1 = torch.empty(2 * p * h1, 1, dtype=ref.dtype, device=ref.device)
-        # far-state factors: (reliability row, input columns, standardizer) per pair that has one
+        # far-state factors: (reliability row, input columns, estimator) per pair that has one
         self.factors: list[tuple[int, int, int, nn.Module]] = []
         for i, pair in enumerate(pairs):
             lo, hi = offsets[pair.tap], offsets[pair.tap] + widths[pair.tap]
@@ -161,7 +175,7 @@ class _Group:
                 rows = slice((2 * i + j) * h1, (2 * i + j + 1) * h1)
                 w1[rows, lo:hi], b1[rows, 0] = _first_layer(pair, net, centres.get(pair.tap))
             if pair.kind == "reliability" and getattr(pair.est, "far_decay", None) is not None:
-                self.factors.append((i, lo, hi, pair.est.standardizer))
+                self.factors.append((i, lo, hi, pair.est))
         self.w1, self.b1 = w1, b1
         self.hidden: list[tuple[torch.Tensor, torch.Tensor]] = []
         nets = [n for pair in pairs for n in (pair.a, pair.b)]
@@ -185,8 +199,8 @@ class _Group:
             # softsign(mean_k |d|) = s / (k + s) with s = sum_k |d|; overflow (NaN) -> 0
             s = (d[: self.n_rel] if self.unc_taps else d).abs().sum(1)
             r = torch.nan_to_num_(s.div_(s + self.out), nan=0.0)
-            for i, lo, hi, std in self.factors:
-                r[i].mul_(std.factor(x[:, lo:hi] / std.std()))  # x is centred already
+            for i, lo, hi, est in self.factors:
+                r[i].mul_(_factor(est, x[:, lo:hi]))
         if self.unc_taps:
             big = torch.finfo(d.dtype).max
             u = torch.nan_to_num_((d[self.n_rel :] if self.n_rel else d).square().mean(1), nan=big, posinf=big)
@@ -331,9 +345,8 @@ class FusedScorer:
                     dest.update(zip(taps, block.unbind(0)))
                     if len(taps) == len(self.taps):
                         whole[i] = block
-        std = standardizer_of(self.reliability[gate]) if gate in self.reliability else None
-        if std is not None and self.reliability[gate].far_decay is not None:
-            factor = std.factor(xs[gate] / std.std())  # xs[gate] is centred already
+        if gate in self.reliability and self.reliability[gate].far_decay is not None:
+            factor = _factor(self.reliability[gate], xs[gate])
             for t in rel:
                 if t != gate:
                     rel[t].mul_(factor)  # in place: a view of its group's block, which stays consistent
@@ -379,11 +392,11 @@ def fused_update(est: ReliabilityEstimator, trained: Any, irrelevant: Any) -> di
     t = est._check(trained, "trained")
     i = est._check(irrelevant, "irrelevant")
     est.observe(t)
-    z, factor = est.prepare(torch.cat([t, i]))
+    u, factor = est.prepare(torch.cat([t, i]))
     with torch.no_grad():
-        ref = est.reference(z)
-    rel = softsign_distance(ref, est.evaluator(z), train=True)
-    if factor is not None:
+        ref = est.reference(u)
+    rel = softsign_distance(ref, est.evaluator(u), train=True)
+    if factor is not None and est.far_in_loss:
         rel = rel * factor
     n = t.shape[0]
     improve = -rel[:n].mean()

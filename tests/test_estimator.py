@@ -81,10 +81,9 @@ def test_loss_terms_match_equations():
     t, i = torch.randn(16, 3), torch.randn(16, 3)
     terms = est.loss(t, i)
 
-    def rel(x):
-        z = (x - est.standardizer.mean) / est.standardizer.std()  # the standardised rows both networks read
-        d = (est.reference(z) - est.evaluator(z)).abs().mean(1)
-        return d / (1 + d) * est.standardizer.factor(z)
+    def rel(x):  # the loss is the paper's, on raw inputs, without the far-state factor (scoring only)
+        d = (est.reference(x) - est.evaluator(x)).abs().mean(1)
+        return d / (1 + d)
 
     reg = sum(((pe - pr).abs() ** 2).sum() for pe, pr in zip(est.evaluator.parameters(), est.reference.parameters()))
     torch.testing.assert_close(terms["improve"], -rel(t).mean())

@@ -19,7 +19,10 @@ from reliability_wrapper.checkpoint import load_checkpoint, save_checkpoint
 from reliability_wrapper.metrics import auroc
 from reliability_wrapper.samplers import ShellSampler
 
-DESIGNS = {"default": {}, "gausswave": {"activation": "gausswave", "later_bias": False}}
+DESIGNS = {
+    "default": {},
+    "z+gausswave+factor_in_loss": {"standardize": True, "activation": "gausswave", "later_bias": False, "far_in_loss": True},
+}
 D = 12
 
 
@@ -148,7 +151,7 @@ def test_feature_taps_read_zero_where_the_observation_is_far_even_if_the_feature
 
 
 def test_checkpoint_round_trips_the_running_statistics(tmp_path) -> None:
-    est, data = train_bare({"activation": "gausswave", "later_bias": False}, ShellSampler((D,)), updates=30)
+    est, data = train_bare(DESIGNS["z+gausswave+factor_in_loss"], ShellSampler((D,)), updates=30)
     path = save_checkpoint(est, tmp_path / "est.safetensors")
     back = load_checkpoint(path)  # rebuilt from the manifest alone
     for name in ("count", "mean", "var", "tail"):
@@ -156,7 +159,7 @@ def test_checkpoint_round_trips_the_running_statistics(tmp_path) -> None:
     assert back.config == est.config
     x = torch.cat([data[:64], 1e4 * torch.randn(8, D)])
     assert torch.equal(back.reliability(x), est.reliability(x))
-    fresh = ReliabilityEstimator(D, seed=est.seed, activation="gausswave", later_bias=False)
+    fresh = ReliabilityEstimator(D, seed=est.seed, **DESIGNS["z+gausswave+factor_in_loss"])
     assert not torch.equal(fresh.standardizer.mean, est.standardizer.mean)  # the statistics came from the file
 
 
@@ -289,4 +292,4 @@ def test_far_ood_quick_run_writes_its_tables(tmp_path) -> None:
             assert 0.0 <= agg[f"{kind}/rnd/{tap}/auroc"]["min"] <= 1.0
     text = (tmp_path / "out" / "tables.md").read_text()
     assert "## Summary" in text and "## Design `paper`" in text and "| ppo_cartpole | scale_1e06 |" in text
-    assert json.loads((tmp_path / "out" / "summary.json").read_text())["designs"]["paper"]["standardize"] is False
+    assert json.loads((tmp_path / "out" / "summary.json").read_text())["designs"]["paper"] == {"far_decay": None}
