@@ -188,6 +188,16 @@ class ReliabilityEstimator(PairEstimator):
         z = self.standardizer(x)
         return (z if self.standardize else x), (self.standardizer.factor(z) if self.far_decay is not None else None)
 
+    def far_factor(self, x: torch.Tensor, *, centred: bool = False) -> torch.Tensor:
+        """The far-state factor per row of ``x`` (rows minus the running mean when ``centred``).
+
+        :raises ValueError: without ``far_decay``.
+        """
+        if self.far_decay is None or self.standardizer is None:
+            raise ValueError("this estimator has no far-state factor (far_decay=None)")
+        std = self.standardizer
+        return std.factor((x if centred else x - std.mean) / std.std())
+
     def score(self, x: torch.Tensor, *, train: bool = False) -> torch.Tensor:
         """``factor(x) * softsign(mean |Ref(u) - Evalu(u)|)`` per row of validated ``x``.
 

@@ -18,13 +18,8 @@ stacked so that
   (bias_b - bias_a)``, one ``baddbmm`` for all pairs (``addmm`` for one), with the multiply-adds of the
   two separate output layers and no more.
 
-Reliability estimators that z-score their inputs (``standardize``, the default) are
-fused on centred inputs: each tap's features minus its reliability standardizer's mean
-(centring first keeps the rounding of ``x - mean`` as unfused); the reliability
-networks' first-layer weights are divided by the standardizer's ``std``, and every other
-network of the tap gets ``W @ mean`` added to its first-layer bias. The far-state factor
-(per row, from the same centred input) then multiplies each reliability, and the
-``gate`` tap's factor multiplies every other tap's (``docs/far_states.md``).
+The far-state factor multiplies each reliability per row, and the ``gate`` tap's factor
+every other tap's; estimators with ``standardize`` run on centred inputs (``docs/far_states.md``).
 
 Small batches are bound by dispatch, so up to ``stack_rows`` (512) rows all taps go
 through a single group (block-diagonal first layer: some wasted multiply-adds, half the
@@ -122,19 +117,11 @@ def standardizer_of(est: nn.Module) -> nn.Module | None:
     return getattr(est, "standardizer", None) if getattr(est, "standardize", False) else None
 
 
-def _factor(est: nn.Module, x: torch.Tensor) -> torch.Tensor:
-    """The far-state factor of ``est`` per row of ``x`` (centred already when its networks read z-scores)."""
-    std = est.standardizer
-    return std.factor((x if standardizer_of(est) is not None else x - std.mean) / std.std())
-
-
 def _first_layer(pair: _Pair, net: list[nn.Linear], centre: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
-    """First-layer weight and bias on the tap's centred input ``x - centre``.
+    """First-layer weight and bias on the tap's input minus ``centre`` (its z-scoring estimator's mean).
 
-    The centre is the tap's reliability standardizer mean: a reliability network reads
-    ``(x - mean) / std``, so its weights are divided by ``std``; any other network reads
-    ``x``, so ``W @ centre`` moves into its bias (centring first keeps the rounding of
-    ``x - mean`` as in the unfused path, even where ``|mean| >> std``).
+    A network reading ``(x - mean) / std`` gets ``W / std``; any other ``W @ centre`` in its bias.
+    Centring first keeps the rounding of ``x - mean`` as unfused, even where ``|mean| >> std``.
     """
     w, b = net[0].weight.detach(), _bias(net[0])
     std = standardizer_of(pair.est) if pair.kind == "reliability" else None
@@ -200,7 +187,7 @@ class _Group:
             s = (d[: self.n_rel] if self.unc_taps else d).abs().sum(1)
             r = torch.nan_to_num_(s.div_(s + self.out), nan=0.0)
             for i, lo, hi, est in self.factors:
-                r[i].mul_(_factor(est, x[:, lo:hi]))
+                r[i].mul_(est.far_factor(x[:, lo:hi], centred=est.standardize))
         if self.unc_taps:
             big = torch.finfo(d.dtype).max
             u = torch.nan_to_num_((d[self.n_rel :] if self.n_rel else d).square().mean(1), nan=big, posinf=big)
@@ -346,7 +333,7 @@ class FusedScorer:
                     if len(taps) == len(self.taps):
                         whole[i] = block
         if gate in self.reliability and self.reliability[gate].far_decay is not None:
-            factor = _factor(self.reliability[gate], xs[gate])
+            factor = self.reliability[gate].far_factor(xs[gate], centred=self.reliability[gate].standardize)
             for t in rel:
                 if t != gate:
                     rel[t].mul_(factor)  # in place: a view of its group's block, which stays consistent
