@@ -1,22 +1,144 @@
-"""Plumbing shared by the two-network estimators: checks, device, one optimiser step."""
+"""Plumbing shared by the two-network estimators: checks, device, and the one guarded optimiser step.
+
+Every training path (:meth:`PairEstimator._step`, :func:`~reliability_wrapper.fused.fused_update`,
+the TorchRL loss) ends in :func:`guarded_update` (or :func:`guarded_step`), which guarantees
+that an update never leaves weights, optimiser state or buffers non-finite: a non-finite
+loss, non-finite gradients, or non-finite weights, Adam moments or running statistics after
+the step restore the estimator exactly as it was before the call (weights, optimiser state,
+every buffer: ``updates_`` and the running statistics) and raise
+:class:`~reliability_wrapper.ReliabilityUpdateError`. :func:`restoring` (what
+:meth:`ReliabilityMonitor.transaction` uses) restores several estimators at once when a
+block fails, so a refusal by one also undoes the steps the others took before it.
+"""
 
 from __future__ import annotations
 
+import contextlib
+import math
+from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
 import torch
 from torch import nn
 
-from ._validation import as_batch
+from ._validation import ReliabilityInputError, ReliabilityUpdateError, as_batch, check_estimator_config
 from .networks import first_parameter
 
+#: Estimator constructors call this (re-exported name): every hyper-parameter checked up front.
+check_config = check_estimator_config
 
-def check_common(in_features: Any, lr: float) -> None:
-    """Reject a bad input width or learning rate before any network is built."""
-    if not (isinstance(in_features, int) and not isinstance(in_features, bool) and in_features > 0):
-        raise ValueError(f"in_features must be a positive int, got {in_features!r}")
-    if lr <= 0:
-        raise ValueError(f"lr must be > 0, got {lr}")
+
+def _finite(tensors: list[torch.Tensor]) -> bool:
+    """Whether every value of every tensor is finite: one fused max-abs over the list, one sync."""
+    tensors = [t.detach() for t in tensors if t.is_floating_point() and t.numel()]
+    if not tensors:
+        return True
+    with torch.no_grad():
+        return bool(torch.stack(torch._foreach_norm(tensors, math.inf)).isfinite().all())
+
+
+class _Snapshot:
+    """Copies of an estimator's trained weights, optimiser state and buffers, restorable bit for bit."""
+
+    def __init__(self, est: PairEstimator) -> None:
+        self.est = est
+        self.params = [p for g in est.optimizer.param_groups for p in g["params"]]
+        self.weights = [p.detach().clone() for p in self.params]
+        state = est.optimizer.state
+        self.state = {
+            id(p): {k: (v.clone() if isinstance(v, torch.Tensor) else v) for k, v in state[p].items()}
+            for p in self.params
+            if p in state
+        }
+        self.buffers = list(est.buffers())  # updates_, running statistics, ...
+        self.buffer_values = [b.detach().clone() for b in self.buffers]
+
+    def restore(self) -> None:
+        est = self.est
+        with torch.no_grad():
+            for p, w in zip(self.params, self.weights):
+                p.copy_(w)
+            for b, v in zip(self.buffers, self.buffer_values):
+                b.copy_(v)
+        for p in self.params:
+            saved = self.state.get(id(p))
+            if saved is None:
+                est.optimizer.state.pop(p, None)
+            else:
+                est.optimizer.state[p] = {k: (v.clone() if isinstance(v, torch.Tensor) else v) for k, v in saved.items()}
+        est.optimizer.zero_grad(set_to_none=True)
+
+
+@contextlib.contextmanager
+def restoring(estimators: Iterable[PairEstimator]) -> Iterator[None]:
+    """The estimators exactly as at entry (weights, optimiser state, buffers) if the block raises.
+
+    :param estimators: every estimator the block may change.
+    """
+    snaps = [_Snapshot(est) for est in estimators]
+    try:
+        yield
+    except BaseException:
+        for snap in reversed(snaps):
+            snap.restore()
+        raise
+
+
+def guarded_update(est: PairEstimator, compute: Callable[[], dict[str, torch.Tensor]]) -> dict[str, float]:
+    """Run ``compute()`` and one optimiser step on its ``"loss"``, never leaving the estimator non-finite.
+
+    ``compute`` may change buffers first (e.g. fold the batch into running statistics):
+    the snapshot is taken before it runs, so a refusal, or any error inside, restores
+    those too.
+
+    :param est: the estimator whose trained network (and optimiser) takes the step.
+    :param compute: returns ``{"loss": differentiable scalar, ...}``; every term is returned as a float.
+    :return: the terms as floats; ``est.updates_`` has grown by one.
+    :raises ReliabilityUpdateError: if the loss, the gradients, or the weights, optimiser
+        state or buffers after the step are not finite; the estimator is then exactly as before.
+    """
+    snap = _Snapshot(est)
+    try:
+        return _step(est, compute(), snap)
+    except BaseException:
+        snap.restore()
+        raise
+
+
+def guarded_step(est: PairEstimator, terms: dict[str, torch.Tensor]) -> dict[str, float]:
+    """:func:`guarded_update` of terms already computed (nothing changed before the call)."""
+    return guarded_update(est, lambda: terms)
+
+
+def _step(est: PairEstimator, terms: dict[str, torch.Tensor], snap: _Snapshot) -> dict[str, float]:
+    values = {k: float(v.detach()) for k, v in terms.items()}
+    what = f"{type(est).__name__}.{est.trained_name}"
+    hint = "scale or clip the observations/features (e.g. VecNormalize), or lower lr"
+    unchanged = "update refused, weights, optimiser state and statistics unchanged"
+    if not math.isfinite(values["loss"]):
+        raise ReliabilityUpdateError(
+            f"{what}: the loss is {values['loss']} on this batch (its values overflow the network); {unchanged}; {hint}"
+        )
+    est.optimizer.zero_grad(set_to_none=True)
+    terms["loss"].backward()
+    try:
+        est.optimizer.step()
+    except RuntimeError as exc:  # e.g. a step size that overflows the parameters' dtype
+        raise ReliabilityUpdateError(f"{what}: the optimiser step failed ({exc}); {unchanged}; {hint}") from exc
+    # One check after the step covers non-finite gradients too (they make the step non-finite);
+    # the first moment stays finite whenever gradients, weights and second moments are.
+    state = [st["exp_avg_sq"] for p in snap.params if "exp_avg_sq" in (st := est.optimizer.state.get(p, {}))]
+    if not _finite([*snap.params, *state, *snap.buffers]):
+        grads_ok = _finite([p.grad for p in snap.params if p.grad is not None])
+        if not grads_ok:
+            cause = "non-finite gradients on this batch"
+        elif not _finite(snap.buffers):
+            cause = "the batch would make the running statistics non-finite"
+        else:
+            cause = "the optimiser step would make weights or Adam moments non-finite"
+        raise ReliabilityUpdateError(f"{what}: {cause} (loss {values['loss']}); {unchanged}; {hint}")
+    est.updates_ += 1
+    return values
 
 
 class PairEstimator(nn.Module):
@@ -46,10 +168,17 @@ class PairEstimator(nn.Module):
     def _check(self, x: Any, name: str = "input") -> torch.Tensor:
         return as_batch(x, features=self.in_features, dtype=self.dtype, device=self.device, name=name)
 
+    def _check_train(self, x: Any, name: str) -> torch.Tensor:
+        """A training batch: as :meth:`_check`, and never empty (a mean over no rows is NaN)."""
+        x = self._check(x, name)
+        if x.shape[0] == 0:
+            raise ReliabilityInputError(f"{name}: an update needs a non-empty batch, got shape {tuple(x.shape)}")
+        return x
+
     def _step(self, terms: dict[str, torch.Tensor]) -> dict[str, float]:
-        """One optimiser step on ``terms["loss"]``; the frozen network never moves."""
-        self.optimizer.zero_grad(set_to_none=True)
-        terms["loss"].backward()
-        self.optimizer.step()
-        self.updates_ += 1
-        return {k: float(v.detach()) for k, v in terms.items()}
+        """One guarded optimiser step on ``terms["loss"]``; the frozen network never moves."""
+        return guarded_step(self, terms)
+
+    def _update(self, compute: Callable[[], dict[str, torch.Tensor]]) -> dict[str, float]:
+        """:func:`guarded_update`: ``compute`` may fold the batch into buffers before the loss."""
+        return guarded_update(self, compute)
