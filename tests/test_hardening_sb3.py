@@ -159,7 +159,8 @@ def test_callback_skips_refused_updates_counts_and_warns_and_the_agent_learns_as
     model = build("DQN")
     # A sampler whose states overflow the input estimators: every update is refused.
     huge = lambda n, g: 3e38 * torch.sign(torch.randn((n, 4), generator=g))  # noqa: E731
-    r = ReliableModel(model, huge, estimator_kwargs=SMALL, rnd_kwargs=SMALL)
+    # networks reading z-scores overflow on them (raw-input networks, the default, may stay finite)
+    r = ReliableModel(model, huge, estimator_kwargs={**SMALL, "standardize": True}, rnd_kwargs=SMALL)
     before = {k: v.clone() for k, v in r.monitor.state_dict().items()}
     cb = r.callback(batch_size=16, train_freq=8)
     with pytest.warns(RuntimeWarning, match="ReliabilityCallback skipped an update"):
