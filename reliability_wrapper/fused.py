@@ -18,6 +18,9 @@ stacked so that
   (bias_b - bias_a)``, one ``baddbmm`` for all pairs (``addmm`` for one), with the multiply-adds of the
   two separate output layers and no more.
 
+The far-state factor multiplies each reliability per row, and the ``gate`` tap's factor
+every other tap's; estimators with ``standardize`` run on centred inputs (``docs/far_states.md``).
+
 Small batches are bound by dispatch, so up to ``stack_rows`` (512) rows all taps go
 through a single group (block-diagonal first layer: some wasted multiply-adds, half the
 ops; measured faster up to 256 rows on a 2-core CPU); larger batches use one group per
@@ -111,17 +114,15 @@ def _bias(layer: nn.Linear) -> torch.Tensor:
 
 
 def standardizer_of(est: nn.Module) -> nn.Module | None:
-    """The running standardizer of a reliability estimator, if it has one."""
-    return getattr(est, "standardizer", None)
+    """The running standardizer of a reliability estimator whose networks read z-scores, if any."""
+    return getattr(est, "standardizer", None) if getattr(est, "standardize", False) else None
 
 
 def _first_layer(pair: _Pair, net: list[nn.Linear], centre: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
-    """First-layer weight and bias on the tap's centred input ``x - centre``.
+    """First-layer weight and bias on the tap's input minus ``centre`` (its z-scoring estimator's mean).
 
-    The centre is the tap's reliability standardizer mean: a reliability network reads
-    ``(x - mean) / std``, so its weights are divided by ``std``; any other network reads
-    ``x``, so ``W @ centre`` moves into its bias (centring first keeps the rounding of
-    ``x - mean`` as in the unfused path, even where ``|mean| >> std``).
+    A network reading ``(x - mean) / std`` gets ``W / std``; any other ``W @ centre`` in its bias.
+    Centring first keeps the rounding of ``x - mean`` as unfused, even where ``|mean| >> std``.
     """
     w, b = net[0].weight.detach(), _bias(net[0])
     std = standardizer_of(pair.est) if pair.kind == "reliability" else None
@@ -154,7 +155,7 @@ class _Group:
         # contiguous, so bias adds and reductions run along long rows and no reshape copies
         w1 = torch.zeros(2 * p * h1, total, dtype=ref.dtype, device=ref.device)
         b1 = torch.empty(2 * p * h1, 1, dtype=ref.dtype, device=ref.device)
-        # far-state factors: (reliability row, input columns, standardizer) per pair that has one
+        # far-state factors: (reliability row, input columns, estimator) per pair that has one
         self.factors: list[tuple[int, int, int, nn.Module]] = []
         for i, pair in enumerate(pairs):
             lo, hi = offsets[pair.tap], offsets[pair.tap] + widths[pair.tap]
@@ -162,7 +163,7 @@ class _Group:
                 rows = slice((2 * i + j) * h1, (2 * i + j + 1) * h1)
                 w1[rows, lo:hi], b1[rows, 0] = _first_layer(pair, net, centres.get(pair.tap))
             if pair.kind == "reliability" and getattr(pair.est, "far_decay", None) is not None:
-                self.factors.append((i, lo, hi, pair.est.standardizer))
+                self.factors.append((i, lo, hi, pair.est))
         self.w1, self.b1 = w1, b1
         self.hidden: list[tuple[torch.Tensor, torch.Tensor]] = []
         nets = [n for pair in pairs for n in (pair.a, pair.b)]
@@ -186,8 +187,8 @@ class _Group:
             # softsign(mean_k |d|) = s / (k + s) with s = sum_k |d|; overflow (NaN) -> 0
             s = (d[: self.n_rel] if self.unc_taps else d).abs().sum(1)
             r = torch.nan_to_num_(s.div_(s + self.out), nan=0.0)
-            for i, lo, hi, std in self.factors:
-                r[i].mul_(std.factor(x[:, lo:hi] / std.std()))  # x is centred already
+            for i, lo, hi, est in self.factors:
+                r[i].mul_(est.far_factor(x[:, lo:hi], centred=est.standardize))
         if self.unc_taps:
             big = torch.finfo(d.dtype).max
             u = torch.nan_to_num_((d[self.n_rel :] if self.n_rel else d).square().mean(1), nan=big, posinf=big)
@@ -332,9 +333,8 @@ class FusedScorer:
                     dest.update(zip(taps, block.unbind(0)))
                     if len(taps) == len(self.taps):
                         whole[i] = block
-        std = standardizer_of(self.reliability[gate]) if gate in self.reliability else None
-        if std is not None and self.reliability[gate].far_decay is not None:
-            factor = std.factor(xs[gate] / std.std())  # xs[gate] is centred already
+        if gate in self.reliability and self.reliability[gate].far_decay is not None:
+            factor = self.reliability[gate].far_factor(xs[gate], centred=self.reliability[gate].standardize)
             for t in rel:
                 if t != gate:
                     rel[t].mul_(factor)  # in place: a view of its group's block, which stays consistent
@@ -382,11 +382,11 @@ def fused_update(est: ReliabilityEstimator, trained: Any, irrelevant: Any) -> di
 
     def terms() -> dict[str, torch.Tensor]:
         est.observe(t)  # inside the guard: a refused step restores the statistics too
-        z, factor = est.prepare(torch.cat([t, i]))
+        u, factor = est.prepare(torch.cat([t, i]))
         with torch.no_grad():
-            ref = est.reference(z)
-        rel = softsign_distance(ref, est.evaluator(z), train=True)
-        if factor is not None:
+            ref = est.reference(u)
+        rel = softsign_distance(ref, est.evaluator(u), train=True)
+        if factor is not None and est.far_in_loss:
             rel = rel * factor
         n = t.shape[0]
         improve = -rel[:n].mean()
