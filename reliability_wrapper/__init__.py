@@ -11,6 +11,7 @@ from ._validation import ReliabilityInputError
 from ._version import __version__
 from .checkpoint import CheckpointError, load_checkpoint, read_manifest, save_checkpoint
 from .estimator import ReliabilityEstimator
+from .guard import GuardOutput, ReliabilityGuard, calibrate, threshold_for
 from .monitor import MonitorOutput, ReliabilityMonitor
 from .networks import mlp
 from .rnd import RNDEstimator
@@ -22,10 +23,12 @@ __all__ = [
     "BoxSampler",
     "CheckpointError",
     "GaussianSampler",
+    "GuardOutput",
     "MixtureSampler",
     "MonitorOutput",
     "RNDEstimator",
     "ReliabilityEstimator",
+    "ReliabilityGuard",
     "ReliabilityInputError",
     "ReliabilityMonitor",
     "ReliabilitySwitch",
@@ -39,6 +42,7 @@ __all__ = [
     "by_max_q",
     "by_reliability",
     "by_rnd",
+    "calibrate",
     "greedy",
     "input_of",
     "load_checkpoint",
@@ -46,4 +50,5 @@ __all__ = [
     "output_of",
     "read_manifest",
     "save_checkpoint",
+    "threshold_for",
 ]
