@@ -267,6 +267,11 @@ class ReliabilityGuard:
             self._fresh = torch.cat([self._fresh, torch.ones(grow, dtype=torch.bool, device=device)])
 
     # -- decisions -------------------------------------------------------------------
+    @property
+    def stateless(self) -> bool:
+        """True for ``k = m = 1``: each decision depends on its row's score only (any batch size is fine)."""
+        return self.hand_over_after == 1 and self.hand_back_after == 1
+
     def low(self, values: torch.Tensor) -> torch.Tensor:
         """``(batch,)`` True where a score says "not trained here" (below the threshold, or NaN).
 
@@ -291,6 +296,8 @@ class ReliabilityGuard:
         ids = None if env_ids is None else torch.as_tensor(env_ids, dtype=torch.long, device=v.device).reshape(-1)
         if ids is not None and ids.shape != v.shape:
             raise ValueError(f"env_ids must have one entry per row ({v.numel()}), got shape {tuple(ids.shape)}")
+        if self.stateless and ids is None and self._fresh is not None and self._fresh.numel() != v.numel():
+            self.reset()  # k = m = 1 decides from each row's own score: nothing to keep across batch sizes
         self._state(v.numel(), v.device, ids)
         rows = torch.arange(v.numel(), device=v.device) if ids is None else ids
         mode, run, fresh = self._mode[rows], self._run[rows], self._fresh[rows]

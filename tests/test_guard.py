@@ -52,6 +52,7 @@ def test_policy_acts_where_trained_fallback_elsewhere(trained):
     assert out.fallback.tolist() == (rel < 0.2).tolist() == [False, True, False, True]
     assert out.action.tolist() == [2, 0, 2, 0]
     assert guard.counts.rows == 4 and guard.counts.fallback == 2 and guard.counts.fallback_share == 0.5
+    assert guard.stateless and guard(obs[:3]).fallback.tolist() == [False, True, False]  # any batch size
 
 
 def test_tie_at_threshold_keeps_policy_nan_falls_back(trained):

@@ -1,0 +1,475 @@
+"""A narrow policy guarded by reliability, with a cautious fallback, on the point-mass task.
+
+    python benchmarks/guard.py            # 3 seeds (a few minutes on 2 cores)
+    python benchmarks/guard.py --quick    # every phase, small budgets, 2 seeds
+
+Harness. Per seed, a *narrow* policy is trained by imitation of the hand-written goal-seeking
+controller (behaviour cloning on the states the controller visits from one quadrant's ring
+starts, Eq. 19, then DAgger rounds on the policy's own states from the same starts): it
+solves its quadrant, and was never trained elsewhere. Its reliability and RND estimators
+(input, features, "both") are trained on the same states, once on clean observations and
+once with Gaussian noise (``train_noise`` x each feature's std). The *fallback* is the same
+controller with more velocity damping: slower, but it reaches the goal from every grid start.
+The policy's own states from new starts of its quadrant calibrate the thresholds (``accept``
+of them pass), and those from other new starts measure false rejects; the controller's
+states from the other quadrants, outside the policy's quadrant and farther than 100 from
+the goal, are the out-of-domain set (false accepts, AUROC).
+
+Roll-outs from the 441 grid starts (Eq. 13) and from ring starts, with sensor noise at run
+time (``noise`` x each feature's std, seen by every controller): the narrow policy alone,
+the fallback alone, guarded by reliability, guarded by RND (and a hysteresis variant).
+Thresholds calibrated on one seed's model are applied to the other seeds' models
+(transfer). Writes ``summary.json``, ``summary.md``, the ODD map and one MLflow parent run
+with a child per seed.
+
+Sign: reliability higher = more trustworthy, in [0, 1]; RND uncertainty higher = less known.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from reliability_wrapper import ReliabilityGuard, ReliabilityMonitor, input_of, threshold_for
+from reliability_wrapper.guard import accept_rates
+from reliability_wrapper.integrations.mlflow import DEFAULT_TRACKING_URI, RunLogger
+from reliability_wrapper.metrics import auroc
+from reliability_wrapper.pointmass import N_ACTIONS, OBS_DIM, ConsistentStateSampler, decode_observation
+from reliability_wrapper.pointmass import goal_seeking_policy, grid_starts, ring_starts, rollout
+from reliability_wrapper.pointmass import score_map
+from reliability_wrapper.pointmass.odd import NEAR_GOAL, map_accept_rates, odd_map, regions, visited_regions
+
+from common import cli, run_jobs
+
+KINDS = ("reliability", "rnd")
+
+
+@dataclass
+class Config:
+    """Benchmark settings."""
+
+    seeds: int = 3
+    """seeds 0 .. seeds-1 (policy, estimators, data)"""
+    quadrant: int = 1
+    """the narrow policy's quadrant of the ring (Eq. 19)"""
+    train_starts: int = 512
+    """training episodes from the quadrant's ring (the controller's, then the policy's own in DAgger)"""
+    holdout_starts: int = 256
+    """the policy's own episodes from new starts of its quadrant, for each of the calibration and the test set"""
+    bc_steps: int = 1500
+    """behaviour-cloning steps of the narrow policy on the controller's states"""
+    dagger_rounds: int = 2
+    """DAgger rounds: the policy's own states from the training starts, labelled by the controller, join the data"""
+    dagger_steps: int = 1000
+    """training steps after each DAgger round"""
+    tap: str = "both"
+    """the tap the guards decide by (input, features or both)"""
+    estimator_updates: int = 600
+    """updates of each monitor (reliability and RND on input and features)"""
+    batch_size: int = 1024
+    """batch of both trainings"""
+    net_arch: tuple[int, ...] = (64, 64)
+    """the policy's hidden sizes (ReLU); the last hidden layer is the "features" tap"""
+    expert_damping: float = 0.5
+    """damping of the controller the narrow policy imitates"""
+    fallback_damping: float = 1.0
+    """damping of the fallback controller (more damping: slower, safer)"""
+    accept: float = 0.95
+    """share of calibration states the threshold accepts (nominal false rejects: 1 - accept)"""
+    noise: tuple[float, ...] = (0.0, 0.1, 0.3)
+    """run-time sensor noise levels, x each feature's std on the training states"""
+    train_noise: float = 0.1
+    """noise on the observations of the second, noise-trained pair of estimators"""
+    hysteresis: tuple[int, int] = (3, 3)
+    """(k, m) of the hysteresis variant: k low steps to hand over, m high steps to hand back"""
+    ring_starts: int = 256
+    """random ring starts (all quadrants) of the ring evaluation"""
+    calib_sizes: tuple[int, ...] = (30, 100, 300, 1000, 3000)
+    """calibration set sizes of the sample-size study"""
+    calib_draws: int = 200
+    """random subsets per size in the sample-size study"""
+    workers: int = 1
+    """worker processes for the seeds (0: one per core)"""
+    tracking_uri: str = DEFAULT_TRACKING_URI
+    """MLflow tracking URI: the sqlite file in the working directory, or http://host:port"""
+    experiment: str = "guard"
+    """MLflow experiment name"""
+    out: str = "runs/guard"
+    """directory for summary.json, summary.md and the ODD map"""
+    figures: bool = True
+    """write the ODD map PNG"""
+    quick: bool = False
+    """small budgets, 2 seeds (under a minute or two)"""
+
+    def quick_budget(self) -> Config:
+        return dataclasses.replace(
+            self, seeds=2, train_starts=96, holdout_starts=48, bc_steps=300, dagger_rounds=1, dagger_steps=150,
+            estimator_updates=150, batch_size=256,
+            ring_starts=48, noise=(0.0, 0.3), calib_sizes=(30, 300), calib_draws=20,
+        )
+
+
+# -- data and training ---------------------------------------------------------------
+def expert_states(starts: np.ndarray, damping: float) -> np.ndarray:
+    """Every observation the goal-seeking controller acts in from ``starts``."""
+    expert, seen = goal_seeking_policy(damping), []
+
+    def record(obs: np.ndarray) -> np.ndarray:
+        seen.append(obs.copy())
+        return expert(obs)
+
+    rollout(record, starts, record_trajectories=False)
+    return np.concatenate(seen)
+
+
+def out_of_domain(cfg: Config, seed: int) -> np.ndarray:
+    """Expert states of the other quadrants outside the narrow quadrant and farther than 100 from the goal."""
+    others = [q for q in (1, 2, 3, 4) if q != cfg.quadrant]
+    obs = np.concatenate([expert_states(ring_starts(cfg.holdout_starts, 30 + 10 * seed + q, q), cfg.expert_damping) for q in others])
+    pos, _ = decode_observation(obs)
+    home = regions(pos)[f"ring_q{cfg.quadrant}"]
+    angle = np.mod(np.arctan2(pos[:, 1], pos[:, 0]), 2 * np.pi)
+    in_wedge = (angle >= np.pi / 2 * (cfg.quadrant - 1)) & (angle < np.pi / 2 * cfg.quadrant)
+    return obs[(np.hypot(pos[:, 0], pos[:, 1]) > NEAR_GOAL) & ~in_wedge & ~home]
+
+
+def own_states(policy: nn.Module, starts: np.ndarray) -> np.ndarray:
+    """Every observation the (greedy) policy acts in from ``starts``, episodes ending outside the arena."""
+    seen: list[np.ndarray] = []
+
+    def record(obs: np.ndarray) -> np.ndarray:
+        seen.append(obs.copy())
+        with torch.no_grad():
+            return policy(torch.as_tensor(obs)).argmax(-1).numpy()
+
+    rollout(record, starts, terminate_outside=True, record_trajectories=False)
+    return np.concatenate(seen)
+
+
+def narrow_policy(cfg: Config, x: torch.Tensor, starts: np.ndarray, seed: int) -> tuple[nn.Module, nn.Module, torch.Tensor]:
+    """Behaviour cloning of the controller on ``x``, then DAgger rounds (the policy's own states from
+    ``starts``, labelled by the controller, added to the data); returns ``(policy, feature layer, all states)``."""
+    torch.manual_seed(seed)
+    layers: list[nn.Module] = []
+    width = OBS_DIM
+    for h in cfg.net_arch:
+        layers += [nn.Linear(width, h), nn.ReLU()]
+        width = h
+    body = nn.Sequential(*layers)
+    policy = nn.Sequential(body, nn.Linear(width, N_ACTIONS))
+    expert, optim = goal_seeking_policy(cfg.expert_damping), torch.optim.Adam(policy.parameters(), lr=1e-3)
+    g = torch.Generator().manual_seed(seed)
+    for round_ in range(cfg.dagger_rounds + 1):
+        if round_:
+            x = torch.cat([x, torch.as_tensor(own_states(policy.eval(), starts))])
+        y = torch.as_tensor(expert(x.numpy()))
+        policy.train()
+        for _ in range(cfg.bc_steps if round_ == 0 else cfg.dagger_steps):
+            idx = torch.randint(len(x), (cfg.batch_size,), generator=g)
+            loss = nn.functional.cross_entropy(policy(x[idx]), y[idx])
+            optim.zero_grad()
+            loss.backward()
+            optim.step()
+    return policy.eval(), body, x
+
+
+def train_monitor(cfg: Config, policy: nn.Module, body: nn.Module, x: torch.Tensor, std: torch.Tensor,
+                  noise: float, seed: int) -> ReliabilityMonitor:
+    """Reliability and RND on the policy's input and features, trained on ``x`` (+ noise x std)."""
+    mon = ReliabilityMonitor(policy, ConsistentStateSampler(), {"input": input_of(policy), "features": body}, seed=seed)
+    g = torch.Generator().manual_seed(10_000 + seed)
+    for _ in range(cfg.estimator_updates):
+        batch = x[torch.randint(len(x), (cfg.batch_size,), generator=g)]
+        mon.update(batch + noise * std * torch.randn(batch.shape, generator=g))
+    return mon
+
+
+# -- roll-outs -----------------------------------------------------------------------
+class RowTracker:
+    """Env index of each row a roll-out passes: rows keep their order as episodes end, and a
+    surviving row's frames 0-15 are its previous frames 4-19 (the frame stack shifts by one)."""
+
+    def __init__(self) -> None:
+        self.prev: np.ndarray | None = None
+        self.ids = np.zeros(0, dtype=np.int64)
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        if self.prev is None:
+            self.ids = np.arange(len(obs))
+        elif len(obs) != len(self.prev):
+            ids, j = np.empty(len(obs), dtype=np.int64), 0
+            for i, row in enumerate(obs):
+                while not np.array_equal(row[:16], self.prev[j, 4:]):
+                    j += 1
+                ids[i], j = self.ids[j], j + 1
+            self.ids = ids
+        self.prev = obs.copy()
+        return self.ids
+
+
+def noisy(policy, sigma: np.ndarray, seed: int, guard: ReliabilityGuard | None = None):
+    """``policy`` (or ``guard``) acting on observations with Gaussian sensor noise of std ``sigma``."""
+    rng, track = np.random.default_rng(seed), RowTracker()
+
+    def act(obs: np.ndarray):
+        ids = track(obs)
+        x = (obs + rng.standard_normal(obs.shape) * sigma).astype(np.float32)
+        if guard is None:
+            return policy(x)
+        out = guard(torch.as_tensor(x), env_ids=ids)
+        return out.action.numpy(), {"fallback": out.fallback.double().numpy()}
+
+    return act
+
+
+def outcomes(res, prefix: str, reference_reached: np.ndarray | None = None) -> dict[str, float]:
+    m = {f"{prefix}/success_rate": float(res.reached.mean()), f"{prefix}/successes": float(res.reached.sum()),
+         f"{prefix}/steps_to_goal": float(np.nanmean(res.steps_to_goal)) if res.reached.any() else float("nan")}
+    if "fallback" in res.scores:
+        fb = res.scores["fallback"]
+        m[f"{prefix}/fallback_share"] = float(fb[res.step_mask].mean())
+        if reference_reached is not None and reference_reached.any():  # where the narrow policy alone succeeds
+            m[f"{prefix}/false_alarm_share"] = float(fb[reference_reached][res.step_mask[reference_reached]].mean())
+    return m
+
+
+def greedy_of(policy: nn.Module):
+    def act(obs: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return policy(torch.as_tensor(obs)).argmax(-1).numpy()
+
+    return act
+
+
+# -- one seed ------------------------------------------------------------------------
+def run_seed(cfg: Config, seed: int, out: str) -> dict[str, Any]:
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    q = cfg.quadrant
+    starts = ring_starts(cfg.train_starts, 10 * seed, q)
+    policy, body, x_train = narrow_policy(cfg, torch.as_tensor(expert_states(starts, cfg.expert_damping)), starts, seed)
+    x_cal = torch.as_tensor(own_states(policy, ring_starts(cfg.holdout_starts, 10 * seed + 1, q)))
+    x_test = torch.as_tensor(own_states(policy, ring_starts(cfg.holdout_starts, 10 * seed + 2, q)))
+    x_ood = torch.as_tensor(out_of_domain(cfg, seed))
+    std = x_train.std(0)
+    monitors = {"clean": train_monitor(cfg, policy, body, x_train, std, 0.0, seed),
+                "noisy": train_monitor(cfg, policy, body, x_train, std, cfg.train_noise, seed)}
+    fallback = goal_seeking_policy(cfg.fallback_damping)
+    fb_torch = lambda obs: fallback(obs.numpy())  # noqa: E731
+    grid, ring = grid_starts(), ring_starts(cfg.ring_starts, 10_000 + seed)
+    m: dict[str, float] = {"train/states": float(len(x_train)), "train/ood_states": float(len(x_ood))}
+    scores: dict[str, Any] = {}
+    thresholds = {tn: {k: 0.0 for k in KINDS} for tn in monitors}
+
+    def values(mon: ReliabilityMonitor, x: torch.Tensor, kind: str) -> np.ndarray:
+        out = mon.score(x)
+        return (out.reliability if kind == "reliability" else out.rnd)[cfg.tap].double().numpy()
+
+    g = torch.Generator().manual_seed(20_000 + seed)
+    for tn, mon in monitors.items():
+        for kind in KINDS:
+            cal = values(mon, x_cal, kind)
+            t = thresholds[tn][kind] = threshold_for(cal, cfg.accept, kind)
+            m[f"{tn}/{kind}/threshold"] = t
+            sign = 1.0 if kind == "reliability" else -1.0
+            for level in cfg.noise:
+                noise = lambda x: x + level * std * torch.randn(x.shape, generator=g)  # noqa: E731
+                test, ood = values(mon, noise(x_test), kind), values(mon, noise(x_ood), kind)
+                scores[f"{tn}/{kind}/test/{level}"] = test
+                p = f"{tn}/{kind}/noise{level}"
+                m[f"{p}/auroc"] = auroc(sign * test, sign * ood)
+                m[f"{p}/false_reject"] = float(np.mean(sign * test < sign * t))
+                m[f"{p}/false_accept"] = float(np.mean(sign * ood >= sign * t))
+            test0 = scores[f"{tn}/{kind}/test/{cfg.noise[0]}"]
+            rng = np.random.default_rng(seed)
+            for n in cfg.calib_sizes:  # how many calibration states: thresholds from random subsets
+                ts = np.array([threshold_for(rng.choice(cal, size=min(n, cal.size), replace=False), cfg.accept, kind)
+                               for _ in range(cfg.calib_draws)])
+                fr = np.array([np.mean(sign * test0 < sign * t_) for t_ in ts])
+                m[f"{tn}/{kind}/calib_n{n}/threshold_std"] = float(ts.std())
+                m[f"{tn}/{kind}/calib_n{n}/false_reject_p05"] = float(np.quantile(fr, 0.05))
+                m[f"{tn}/{kind}/calib_n{n}/false_reject_p95"] = float(np.quantile(fr, 0.95))
+    m["calib/states"] = float(len(x_cal))
+
+    k, mm = cfg.hysteresis
+    for level in cfg.noise:
+        sigma = (level * std).numpy()
+        lvl = f"noise{level}"
+        for where, starts in (("grid", grid), ("ring", ring)):
+            rec = where == "grid"
+            alone = rollout(noisy(greedy_of(policy), sigma, seed), starts, record_trajectories=rec)
+            m.update(outcomes(alone, f"narrow/{lvl}/{where}"))
+            m.update(outcomes(rollout(noisy(fallback, sigma, seed), starts, record_trajectories=False), f"fallback/{lvl}/{where}"))
+            runs = [(f"{tn}/{kind}", tn, kind, 1, 1) for tn in monitors for kind in KINDS]
+            runs.append((f"clean/reliability_hysteresis{k}-{mm}", "clean", "reliability", k, mm))
+            for name, tn, kind, ko, kb in runs:
+                guard = ReliabilityGuard(monitors[tn], fb_torch, thresholds[tn][kind], tap=cfg.tap, kind=kind,
+                                         hand_over_after=ko, hand_back_after=kb)
+                res = rollout(noisy(None, sigma, seed, guard), starts, record_trajectories=rec)
+                m.update(outcomes(res, f"guard/{name}/{lvl}/{where}", alone.reached))
+                if rec and name == "clean/reliability" and level == cfg.noise[0]:
+                    visited = res
+                    table = accept_rates(res.scores["fallback"][res.step_mask] == 0, visited_regions(res)[1])
+                    m.update({f"odd/visited/{r}/{key}": v for r, d in table.items() for key, v in d.items()})
+
+    clean = ReliabilityGuard(monitors["clean"], fb_torch, thresholds["clean"]["reliability"], tap=cfg.tap)
+
+    def accept(obs: np.ndarray) -> np.ndarray:
+        return ~clean.low(monitors["clean"].score(torch.as_tensor(obs)).reliability[cfg.tap]).numpy()
+
+    omap = odd_map(accept)
+    table = map_accept_rates(omap)
+    m.update({f"odd/at_rest/{r}/{key}": v for r, d in table.items() for key, v in d.items()})
+    figure = None
+    if cfg.figures:
+        from reliability_wrapper.pointmass import plots
+
+        path = Path(out) / f"odd_seed{seed}.png"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fb = score_map(visited, "fallback")
+        maps = {"at rest": omap, "visited from the grid": dataclasses.replace(fb, values=1.0 - fb.values, key="guard/accept")}
+        figure = str(plots.plot_score_maps(maps, path, vmin=0.0, vmax=1.0, title=f"seed {seed}: where the guard lets the policy act"))
+    m["seconds"] = time.perf_counter() - t0
+    return {"metrics": m, "scores": scores, "thresholds": thresholds, "figure": figure, "odd_map": omap.values.tolist()}
+
+
+# -- across seeds --------------------------------------------------------------------
+def transfer(cfg: Config, seeds: list[dict[str, Any]]) -> dict[str, float]:
+    """False rejects of seed i's threshold on seed j's fresh in-domain states, i != j, per kind and noise."""
+    out: dict[str, float] = {}
+    nominal = 1.0 - cfg.accept
+    for tn in ("clean", "noisy"):
+        for kind in KINDS:
+            sign = 1.0 if kind == "reliability" else -1.0
+            for level in cfg.noise:
+                fr = [float(np.mean(sign * b["scores"][f"{tn}/{kind}/test/{level}"] < sign * a["thresholds"][tn][kind]))
+                      for i, a in enumerate(seeds) for j, b in enumerate(seeds) if i != j]
+                if fr:
+                    p = f"transfer/{tn}/{kind}/noise{level}"
+                    out[f"{p}/false_reject_mean"], out[f"{p}/false_reject_min"], out[f"{p}/false_reject_max"] = (
+                        float(np.mean(fr)), float(np.min(fr)), float(np.max(fr)))
+                    out[f"{p}/worst_gap_points"] = 100.0 * float(np.max(np.abs(np.array(fr) - nominal)))
+                    out[f"{p}/within_2_points"] = float(out[f"{p}/worst_gap_points"] <= 2.0)
+    return out
+
+
+def aggregate(seeds: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
+    """metric -> {mean, std, min, max, n} over seeds."""
+    keys = sorted(set().union(*(s["metrics"] for s in seeds)))
+    agg = {}
+    for key in keys:
+        v = np.array([s["metrics"][key] for s in seeds if key in s["metrics"]], dtype=float)
+        v = v[np.isfinite(v)]
+        if v.size:
+            agg[key] = {"mean": float(v.mean()), "std": float(v.std()), "min": float(v.min()), "max": float(v.max()), "n": int(v.size)}
+    return agg
+
+
+def done_when(cfg: Config, seeds: list[dict[str, Any]], tr: dict[str, float]) -> dict[str, Any]:
+    """The two criteria: guarded >= either member on the grid (clean), and transfer within 2 points."""
+    lvl = f"noise{cfg.noise[0]}"
+    per_seed = []
+    for s in seeds:
+        m = s["metrics"]
+        best = max(m[f"narrow/{lvl}/grid/successes"], m[f"fallback/{lvl}/grid/successes"])
+        per_seed.append({kind: m[f"guard/clean/{kind}/{lvl}/grid/successes"] >= best for kind in KINDS})
+    return {
+        "guard_at_least_either_member": {k: all(p[k] for p in per_seed) for k in KINDS},
+        "transfer_within_2_points": {k: bool(tr.get(f"transfer/clean/{k}/{lvl}/within_2_points", float("nan")) == 1.0) for k in KINDS},
+    }
+
+
+def _cell(agg: dict[str, Any], key: str, scale: float = 1.0, digits: int = 3) -> str:
+    v = agg.get(key)
+    if v is None:
+        return "-"
+    return f"{scale * v['mean']:.{digits}g} ± {scale * v['std']:.2g}"
+
+
+def markdown(cfg: Config, agg: dict[str, Any], tr: dict[str, float], done: dict[str, Any]) -> str:
+    n = cfg.seeds
+    methods = [("narrow", "narrow"), ("fallback", "fallback"), ("guard/clean/reliability", "guard: reliability"),
+               ("guard/clean/rnd", "guard: RND"), (f"guard/clean/reliability_hysteresis{cfg.hysteresis[0]}-{cfg.hysteresis[1]}",
+               f"guard: reliability, hysteresis {cfg.hysteresis}"), ("guard/noisy/reliability", "guard: reliability, noise-trained"),
+               ("guard/noisy/rnd", "guard: RND, noise-trained")]
+    lines = [f"#### Roll-outs (mean ± std over {n} seeds; grid = the 441 starts of Eq. 13, ring = {cfg.ring_starts} ring starts)", "",
+             "| noise | controller | grid successes | ring success | steps to goal (grid) | fallback share (grid) | false alarms (grid) |",
+             "|---|---|---|---|---|---|---|"]
+    for level in cfg.noise:
+        for key, label in methods:
+            p = f"{key}/noise{level}"
+            lines.append(f"| {level} | {label} | {_cell(agg, f'{p}/grid/successes')} | {_cell(agg, f'{p}/ring/success_rate')} | "
+                         f"{_cell(agg, f'{p}/grid/steps_to_goal')} | {_cell(agg, f'{p}/grid/fallback_share')} | "
+                         f"{_cell(agg, f'{p}/grid/false_alarm_share')} |")
+    lines += ["", f"#### Calibration, noise and transfer (`{cfg.tap}` tap, accept = {cfg.accept}; FR/FA in %)", "",
+              "| estimators | score | noise | AUROC in vs out | FR same model | FA same model | FR other seeds' models (mean, min-max) | worst gap (points) |",
+              "|---|---|---|---|---|---|---|---|"]
+    for tn in ("clean", "noisy"):
+        for kind in KINDS:
+            for level in cfg.noise:
+                p, t = f"{tn}/{kind}/noise{level}", f"transfer/{tn}/{kind}/noise{level}"
+                cross = (f"{100 * tr[f'{t}/false_reject_mean']:.1f} ({100 * tr[f'{t}/false_reject_min']:.1f}-"
+                         f"{100 * tr[f'{t}/false_reject_max']:.1f})" if f"{t}/false_reject_mean" in tr else "-")
+                gap = f"{tr[f'{t}/worst_gap_points']:.1f}" if f"{t}/worst_gap_points" in tr else "-"
+                label = "clean" if tn == "clean" else f"noise {cfg.train_noise}"
+                lines.append(f"| {label} | {kind} | {level} | {_cell(agg, f'{p}/auroc')} | {_cell(agg, f'{p}/false_reject', 100)} | "
+                             f"{_cell(agg, f'{p}/false_accept', 100)} | {cross} | {gap} |")
+    lines += ["", "#### Calibration set size (clean estimators, no noise; FR % over random subsets, pooled over seeds)", "",
+              "| states | score | threshold std | FR 5th percentile | FR 95th percentile |", "|---|---|---|---|---|"]
+    for size in cfg.calib_sizes:
+        for kind in KINDS:
+            p = f"clean/{kind}/calib_n{size}"
+            lines.append(f"| {size} | {kind} | {_cell(agg, f'{p}/threshold_std', 1, 2)} | {_cell(agg, f'{p}/false_reject_p05', 100)} | "
+                         f"{_cell(agg, f'{p}/false_reject_p95', 100)} |")
+    lines += ["", "| threshold per seed | " + " | ".join(KINDS) + " |", "|---|---|---|",
+              "| clean estimators | " + " | ".join(f"{_cell(agg, f'clean/{k}/threshold', 1, 3)} (min {agg[f'clean/{k}/threshold']['min']:.3g}, "
+                                                 f"max {agg[f'clean/{k}/threshold']['max']:.3g})" for k in KINDS) + " |"]
+    lines += ["", "#### Operational domain: accept rate per region (guard by reliability, clean)", "",
+              "| region | at rest on a 42 x 42 grid | states visited from the grid starts |", "|---|---|---|"]
+    for region in ("ring_q1", "ring_q2", "ring_q3", "ring_q4", "near_goal", "arena_other", "outside"):
+        lines.append(f"| {region} | {_cell(agg, f'odd/at_rest/{region}/accept_rate')} | {_cell(agg, f'odd/visited/{region}/accept_rate')} |")
+    lines += ["", "| criterion | reliability | RND |", "|---|---|---|"]
+    for name, res in done.items():
+        lines.append(f"| {name} | {'yes' if res['reliability'] else 'no'} | {'yes' if res['rnd'] else 'no'} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    cfg = cli(Config, argv, description=__doc__.split("\n\n")[0])
+    torch.set_num_threads(1)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    logger = RunLogger(cfg.experiment, cfg.tracking_uri, run_name=f"guard-{time.strftime('%Y%m%d-%H%M%S')}")
+    t0 = time.perf_counter()
+    with logger.parent(params=dataclasses.asdict(cfg), tags={"benchmark": "guard"}):
+        seeds = run_jobs(run_seed, [(cfg, s, str(out)) for s in range(cfg.seeds)], cfg.workers)
+        agg, tr = aggregate(seeds), transfer(cfg, seeds)
+        done = done_when(cfg, seeds, tr)
+        summary = {"config": dataclasses.asdict(cfg), "seeds": {str(i): s["metrics"] for i, s in enumerate(seeds)},
+                   "thresholds": {str(i): s["thresholds"] for i, s in enumerate(seeds)}, "aggregate": agg, "transfer": tr,
+                   "done_when": done, "odd_map_seed0": seeds[0]["odd_map"], "wall_time_s": time.perf_counter() - t0}
+        (out / "summary.json").write_text(json.dumps(summary, indent=2))
+        (out / "summary.md").write_text(markdown(cfg, agg, tr, done))
+        for i, s in enumerate(seeds):
+            with logger.child(f"seed{i}", {"seed": i}):
+                logger.metrics(s["metrics"])
+                if s["figure"]:
+                    logger.artifact(s["figure"], "figures")
+        logger.metrics({**{k: v["mean"] for k, v in agg.items()}, **tr, "wall_time_s": summary["wall_time_s"]})
+        for name in ("summary.json", "summary.md"):
+            logger.artifact(out / name)
+    print(markdown(cfg, agg, tr, done))
+    print(f"wall time {summary['wall_time_s']:.1f} s; MLflow parent run {logger.parent_id} in {cfg.tracking_uri}")
+    return summary
+
+
+if __name__ == "__main__":
+    main()
