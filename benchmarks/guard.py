@@ -38,18 +38,16 @@ import numpy as np
 import torch
 from torch import nn
 
-from reliability_wrapper import ReliabilityGuard, ReliabilityMonitor, input_of, threshold_for
+from reliability_wrapper import ReliabilityGuard, ReliabilityMonitor, input_of, mlp, threshold_for
 from reliability_wrapper.guard import accept_rates
 from reliability_wrapper.integrations.mlflow import DEFAULT_TRACKING_URI, RunLogger
 from reliability_wrapper.metrics import auroc
 from reliability_wrapper.pointmass import N_ACTIONS, OBS_DIM, ConsistentStateSampler, decode_observation
-from reliability_wrapper.pointmass import goal_seeking_policy, grid_starts, ring_starts, rollout
-from reliability_wrapper.pointmass import score_map
-from reliability_wrapper.pointmass.odd import NEAR_GOAL, map_accept_rates, odd_map, regions, visited_regions
+from reliability_wrapper.pointmass import goal_seeking_policy, grid_starts, ring_starts, rollout, score_map
+from reliability_wrapper.pointmass.odd import NEAR_GOAL, map_accept_rates, odd_map, visited_regions
 
 from common import cli, run_jobs
-
-KINDS = ("reliability", "rnd")
+from guard_report import KINDS, aggregate, done_when, markdown, transfer
 
 
 @dataclass
@@ -118,58 +116,43 @@ class Config:
 
 
 # -- data and training ---------------------------------------------------------------
-def expert_states(starts: np.ndarray, damping: float) -> np.ndarray:
-    """Every observation the goal-seeking controller acts in from ``starts``."""
-    expert, seen = goal_seeking_policy(damping), []
-
-    def record(obs: np.ndarray) -> np.ndarray:
-        seen.append(obs.copy())
-        return expert(obs)
-
-    rollout(record, starts, record_trajectories=False)
+def states_of(act, starts: np.ndarray, terminate_outside: bool = False) -> np.ndarray:
+    """Every observation ``act`` (a batched numpy policy) acts in from ``starts``."""
+    seen: list[np.ndarray] = []
+    rollout(lambda obs: (seen.append(obs.copy()), act(obs))[1], starts, terminate_outside=terminate_outside,
+            record_trajectories=False)
     return np.concatenate(seen)
 
 
 def out_of_domain(cfg: Config, seed: int) -> np.ndarray:
-    """Expert states of the other quadrants outside the narrow quadrant and farther than 100 from the goal."""
-    others = [q for q in (1, 2, 3, 4) if q != cfg.quadrant]
-    obs = np.concatenate([expert_states(ring_starts(cfg.holdout_starts, 30 + 10 * seed + q, q), cfg.expert_damping) for q in others])
+    """The controller's states from the other quadrants, outside the policy's quadrant and farther than 100 from the goal."""
+    expert = goal_seeking_policy(cfg.expert_damping)
+    obs = np.concatenate([states_of(expert, ring_starts(cfg.holdout_starts, 30 + 10 * seed + q, q)) for q in (1, 2, 3, 4) if q != cfg.quadrant])
     pos, _ = decode_observation(obs)
-    home = regions(pos)[f"ring_q{cfg.quadrant}"]
     angle = np.mod(np.arctan2(pos[:, 1], pos[:, 0]), 2 * np.pi)
     in_wedge = (angle >= np.pi / 2 * (cfg.quadrant - 1)) & (angle < np.pi / 2 * cfg.quadrant)
-    return obs[(np.hypot(pos[:, 0], pos[:, 1]) > NEAR_GOAL) & ~in_wedge & ~home]
+    return obs[(np.hypot(pos[:, 0], pos[:, 1]) > NEAR_GOAL) & ~in_wedge]
 
 
-def own_states(policy: nn.Module, starts: np.ndarray) -> np.ndarray:
-    """Every observation the (greedy) policy acts in from ``starts``, episodes ending outside the arena."""
-    seen: list[np.ndarray] = []
-
-    def record(obs: np.ndarray) -> np.ndarray:
-        seen.append(obs.copy())
+def greedy_of(policy: nn.Module):
+    def act(obs: np.ndarray) -> np.ndarray:
         with torch.no_grad():
             return policy(torch.as_tensor(obs)).argmax(-1).numpy()
 
-    rollout(record, starts, terminate_outside=True, record_trajectories=False)
-    return np.concatenate(seen)
+    return act
 
 
-def narrow_policy(cfg: Config, x: torch.Tensor, starts: np.ndarray, seed: int) -> tuple[nn.Module, nn.Module, torch.Tensor]:
-    """Behaviour cloning of the controller on ``x``, then DAgger rounds (the policy's own states from
-    ``starts``, labelled by the controller, added to the data); returns ``(policy, feature layer, all states)``."""
+def narrow_policy(cfg: Config, starts: np.ndarray, seed: int) -> tuple[nn.Module, torch.Tensor]:
+    """Behaviour cloning on the controller's states from ``starts``, then DAgger rounds (the policy's own
+    states from ``starts``, labelled by the controller, join the data); returns ``(policy, every state)``."""
     torch.manual_seed(seed)
-    layers: list[nn.Module] = []
-    width = OBS_DIM
-    for h in cfg.net_arch:
-        layers += [nn.Linear(width, h), nn.ReLU()]
-        width = h
-    body = nn.Sequential(*layers)
-    policy = nn.Sequential(body, nn.Linear(width, N_ACTIONS))
+    policy = mlp(OBS_DIM, cfg.net_arch, N_ACTIONS, activation="relu")
     expert, optim = goal_seeking_policy(cfg.expert_damping), torch.optim.Adam(policy.parameters(), lr=1e-3)
     g = torch.Generator().manual_seed(seed)
+    x = torch.as_tensor(states_of(expert, starts))
     for round_ in range(cfg.dagger_rounds + 1):
         if round_:
-            x = torch.cat([x, torch.as_tensor(own_states(policy.eval(), starts))])
+            x = torch.cat([x, torch.as_tensor(states_of(greedy_of(policy.eval()), starts, True))])
         y = torch.as_tensor(expert(x.numpy()))
         policy.train()
         for _ in range(cfg.bc_steps if round_ == 0 else cfg.dagger_steps):
@@ -178,13 +161,13 @@ def narrow_policy(cfg: Config, x: torch.Tensor, starts: np.ndarray, seed: int) -
             optim.zero_grad()
             loss.backward()
             optim.step()
-    return policy.eval(), body, x
+    return policy.eval(), x
 
 
-def train_monitor(cfg: Config, policy: nn.Module, body: nn.Module, x: torch.Tensor, std: torch.Tensor,
-                  noise: float, seed: int) -> ReliabilityMonitor:
-    """Reliability and RND on the policy's input and features, trained on ``x`` (+ noise x std)."""
-    mon = ReliabilityMonitor(policy, ConsistentStateSampler(), {"input": input_of(policy), "features": body}, seed=seed)
+def train_monitor(cfg: Config, policy: nn.Module, x: torch.Tensor, std: torch.Tensor, noise: float, seed: int) -> ReliabilityMonitor:
+    """Reliability and RND on the policy's input and features (its last hidden layer), trained on ``x`` (+ noise x std)."""
+    taps = {"input": input_of(policy), "features": input_of(policy[-1])}
+    mon = ReliabilityMonitor(policy, ConsistentStateSampler(), taps, seed=seed)
     g = torch.Generator().manual_seed(10_000 + seed)
     for _ in range(cfg.estimator_updates):
         batch = x[torch.randint(len(x), (cfg.batch_size,), generator=g)]
@@ -241,27 +224,16 @@ def outcomes(res, prefix: str, reference_reached: np.ndarray | None = None) -> d
     return m
 
 
-def greedy_of(policy: nn.Module):
-    def act(obs: np.ndarray) -> np.ndarray:
-        with torch.no_grad():
-            return policy(torch.as_tensor(obs)).argmax(-1).numpy()
-
-    return act
-
-
 # -- one seed ------------------------------------------------------------------------
 def run_seed(cfg: Config, seed: int, out: str) -> dict[str, Any]:
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     q = cfg.quadrant
-    starts = ring_starts(cfg.train_starts, 10 * seed, q)
-    policy, body, x_train = narrow_policy(cfg, torch.as_tensor(expert_states(starts, cfg.expert_damping)), starts, seed)
-    x_cal = torch.as_tensor(own_states(policy, ring_starts(cfg.holdout_starts, 10 * seed + 1, q)))
-    x_test = torch.as_tensor(own_states(policy, ring_starts(cfg.holdout_starts, 10 * seed + 2, q)))
+    policy, x_train = narrow_policy(cfg, ring_starts(cfg.train_starts, 10 * seed, q), seed)
+    x_cal, x_test = (torch.as_tensor(states_of(greedy_of(policy), ring_starts(cfg.holdout_starts, 10 * seed + i, q), True)) for i in (1, 2))
     x_ood = torch.as_tensor(out_of_domain(cfg, seed))
     std = x_train.std(0)
-    monitors = {"clean": train_monitor(cfg, policy, body, x_train, std, 0.0, seed),
-                "noisy": train_monitor(cfg, policy, body, x_train, std, cfg.train_noise, seed)}
+    monitors = {tn: train_monitor(cfg, policy, x_train, std, noise, seed) for tn, noise in (("clean", 0.0), ("noisy", cfg.train_noise))}
     fallback = goal_seeking_policy(cfg.fallback_damping)
     fb_torch = lambda obs: fallback(obs.numpy())  # noqa: E731
     grid, ring = grid_starts(), ring_starts(cfg.ring_starts, 10_000 + seed)
@@ -339,107 +311,6 @@ def run_seed(cfg: Config, seed: int, out: str) -> dict[str, Any]:
         figure = str(plots.plot_score_maps(maps, path, vmin=0.0, vmax=1.0, title=f"seed {seed}: where the guard lets the policy act"))
     m["seconds"] = time.perf_counter() - t0
     return {"metrics": m, "scores": scores, "thresholds": thresholds, "figure": figure, "odd_map": omap.values.tolist()}
-
-
-# -- across seeds --------------------------------------------------------------------
-def transfer(cfg: Config, seeds: list[dict[str, Any]]) -> dict[str, float]:
-    """False rejects of seed i's threshold on seed j's fresh in-domain states, i != j, per kind and noise."""
-    out: dict[str, float] = {}
-    nominal = 1.0 - cfg.accept
-    for tn in ("clean", "noisy"):
-        for kind in KINDS:
-            sign = 1.0 if kind == "reliability" else -1.0
-            for level in cfg.noise:
-                fr = [float(np.mean(sign * b["scores"][f"{tn}/{kind}/test/{level}"] < sign * a["thresholds"][tn][kind]))
-                      for i, a in enumerate(seeds) for j, b in enumerate(seeds) if i != j]
-                if fr:
-                    p = f"transfer/{tn}/{kind}/noise{level}"
-                    out[f"{p}/false_reject_mean"], out[f"{p}/false_reject_min"], out[f"{p}/false_reject_max"] = (
-                        float(np.mean(fr)), float(np.min(fr)), float(np.max(fr)))
-                    out[f"{p}/worst_gap_points"] = 100.0 * float(np.max(np.abs(np.array(fr) - nominal)))
-                    out[f"{p}/within_2_points"] = float(out[f"{p}/worst_gap_points"] <= 2.0)
-    return out
-
-
-def aggregate(seeds: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
-    """metric -> {mean, std, min, max, n} over seeds."""
-    keys = sorted(set().union(*(s["metrics"] for s in seeds)))
-    agg = {}
-    for key in keys:
-        v = np.array([s["metrics"][key] for s in seeds if key in s["metrics"]], dtype=float)
-        v = v[np.isfinite(v)]
-        if v.size:
-            agg[key] = {"mean": float(v.mean()), "std": float(v.std()), "min": float(v.min()), "max": float(v.max()), "n": int(v.size)}
-    return agg
-
-
-def done_when(cfg: Config, seeds: list[dict[str, Any]], tr: dict[str, float]) -> dict[str, Any]:
-    """The two criteria: guarded >= either member on the grid (clean), and transfer within 2 points."""
-    lvl = f"noise{cfg.noise[0]}"
-    per_seed = []
-    for s in seeds:
-        m = s["metrics"]
-        best = max(m[f"narrow/{lvl}/grid/successes"], m[f"fallback/{lvl}/grid/successes"])
-        per_seed.append({kind: m[f"guard/clean/{kind}/{lvl}/grid/successes"] >= best for kind in KINDS})
-    return {
-        "guard_at_least_either_member": {k: all(p[k] for p in per_seed) for k in KINDS},
-        "transfer_within_2_points": {k: bool(tr.get(f"transfer/clean/{k}/{lvl}/within_2_points", float("nan")) == 1.0) for k in KINDS},
-    }
-
-
-def _cell(agg: dict[str, Any], key: str, scale: float = 1.0, digits: int = 3) -> str:
-    v = agg.get(key)
-    if v is None:
-        return "-"
-    return f"{scale * v['mean']:.{digits}g} ± {scale * v['std']:.2g}"
-
-
-def markdown(cfg: Config, agg: dict[str, Any], tr: dict[str, float], done: dict[str, Any]) -> str:
-    n = cfg.seeds
-    methods = [("narrow", "narrow"), ("fallback", "fallback"), ("guard/clean/reliability", "guard: reliability"),
-               ("guard/clean/rnd", "guard: RND"), (f"guard/clean/reliability_hysteresis{cfg.hysteresis[0]}-{cfg.hysteresis[1]}",
-               f"guard: reliability, hysteresis {cfg.hysteresis}"), ("guard/noisy/reliability", "guard: reliability, noise-trained"),
-               ("guard/noisy/rnd", "guard: RND, noise-trained")]
-    lines = [f"#### Roll-outs (mean ± std over {n} seeds; grid = the 441 starts of Eq. 13, ring = {cfg.ring_starts} ring starts)", "",
-             "| noise | controller | grid successes | ring success | steps to goal (grid) | fallback share (grid) | false alarms (grid) |",
-             "|---|---|---|---|---|---|---|"]
-    for level in cfg.noise:
-        for key, label in methods:
-            p = f"{key}/noise{level}"
-            lines.append(f"| {level} | {label} | {_cell(agg, f'{p}/grid/successes')} | {_cell(agg, f'{p}/ring/success_rate')} | "
-                         f"{_cell(agg, f'{p}/grid/steps_to_goal')} | {_cell(agg, f'{p}/grid/fallback_share')} | "
-                         f"{_cell(agg, f'{p}/grid/false_alarm_share')} |")
-    lines += ["", f"#### Calibration, noise and transfer (`{cfg.tap}` tap, accept = {cfg.accept}; FR/FA in %)", "",
-              "| estimators | score | noise | AUROC in vs out | FR same model | FA same model | FR other seeds' models (mean, min-max) | worst gap (points) |",
-              "|---|---|---|---|---|---|---|---|"]
-    for tn in ("clean", "noisy"):
-        for kind in KINDS:
-            for level in cfg.noise:
-                p, t = f"{tn}/{kind}/noise{level}", f"transfer/{tn}/{kind}/noise{level}"
-                cross = (f"{100 * tr[f'{t}/false_reject_mean']:.1f} ({100 * tr[f'{t}/false_reject_min']:.1f}-"
-                         f"{100 * tr[f'{t}/false_reject_max']:.1f})" if f"{t}/false_reject_mean" in tr else "-")
-                gap = f"{tr[f'{t}/worst_gap_points']:.1f}" if f"{t}/worst_gap_points" in tr else "-"
-                label = "clean" if tn == "clean" else f"noise {cfg.train_noise}"
-                lines.append(f"| {label} | {kind} | {level} | {_cell(agg, f'{p}/auroc')} | {_cell(agg, f'{p}/false_reject', 100)} | "
-                             f"{_cell(agg, f'{p}/false_accept', 100)} | {cross} | {gap} |")
-    lines += ["", "#### Calibration set size (clean estimators, no noise; FR % over random subsets, pooled over seeds)", "",
-              "| states | score | threshold std | FR 5th percentile | FR 95th percentile |", "|---|---|---|---|---|"]
-    for size in cfg.calib_sizes:
-        for kind in KINDS:
-            p = f"clean/{kind}/calib_n{size}"
-            lines.append(f"| {size} | {kind} | {_cell(agg, f'{p}/threshold_std', 1, 2)} | {_cell(agg, f'{p}/false_reject_p05', 100)} | "
-                         f"{_cell(agg, f'{p}/false_reject_p95', 100)} |")
-    lines += ["", "| threshold per seed | " + " | ".join(KINDS) + " |", "|---|---|---|",
-              "| clean estimators | " + " | ".join(f"{_cell(agg, f'clean/{k}/threshold', 1, 3)} (min {agg[f'clean/{k}/threshold']['min']:.3g}, "
-                                                 f"max {agg[f'clean/{k}/threshold']['max']:.3g})" for k in KINDS) + " |"]
-    lines += ["", "#### Operational domain: accept rate per region (guard by reliability, clean)", "",
-              "| region | at rest on a 42 x 42 grid | states visited from the grid starts |", "|---|---|---|"]
-    for region in ("ring_q1", "ring_q2", "ring_q3", "ring_q4", "near_goal", "arena_other", "outside"):
-        lines.append(f"| {region} | {_cell(agg, f'odd/at_rest/{region}/accept_rate')} | {_cell(agg, f'odd/visited/{region}/accept_rate')} |")
-    lines += ["", "| criterion | reliability | RND |", "|---|---|---|"]
-    for name, res in done.items():
-        lines.append(f"| {name} | {'yes' if res['reliability'] else 'no'} | {'yes' if res['rnd'] else 'no'} |")
-    return "\n".join(lines) + "\n"
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:

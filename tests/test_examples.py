@@ -27,7 +27,7 @@ def in_unit(*values: float) -> bool:
 
 
 def test_every_example_has_a_test() -> None:
-    tested = {"sb3_dqn_pointmass", "torchrl_dqn_pointmass", "sb3_ppo_cartpole", "plain_torch", "switching"}
+    tested = {"sb3_dqn_pointmass", "torchrl_dqn_pointmass", "sb3_ppo_cartpole", "plain_torch", "switching", "guard"}
     assert {p.stem for p in EXAMPLES.glob("*.py")} == tested
 
 
@@ -75,3 +75,12 @@ def test_switching(capsys) -> None:
     assert in_unit(out["picked_own_side_policy"], out["goal_ratio_switch"], out["goal_ratio_west"])
     assert not math.isnan(out["reliability_west_on_west"])
     assert "goal_ratio_switch" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_guard() -> None:
+    out = load("guard").main(["--steps", "150"])
+    assert 0.0 < out["threshold"] < 1.0 and in_unit(out["held_out_false_reject"])
+    for where in ("ring", "far"):
+        assert in_unit(out[f"{where}_narrow_alone"], out[f"{where}_guarded"], out[f"{where}_guarded_fallback_share"])
+    assert out["far_guarded_fallback_share"] > 0.3  # far from its quadrant the fallback drives
