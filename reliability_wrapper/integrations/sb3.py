@@ -448,7 +448,7 @@ class GuardedModel:
         action, state, info = self.reliable.predict(observation, state, episode_start, deterministic)
         obs_tensor, vectorized = self.reliable.model.policy.obs_to_tensor(observation)
         guard = self.guard
-        if episode_start is not None and guard._fresh is not None:
+        if episode_start is not None and np.any(episode_start):
             guard.reset(np.flatnonzero(np.asarray(episode_start, dtype=bool).reshape(-1)))
         values = torch.as_tensor(np.asarray(info[guard.kind][guard.tap], dtype=np.float64)).reshape(-1)
         fallback = guard.decide(values)
