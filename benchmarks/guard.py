@@ -70,8 +70,9 @@ class Config:
     """training steps after each DAgger round"""
     tap: str = "both"
     """the tap the guards decide by (input, features or both)"""
-    estimator_updates: int = 600
-    """updates of each monitor (reliability and RND on input and features)"""
+    estimator_updates: int = 1800
+    """updates of each monitor (reliability and RND on input and features); at 600 the estimators have not
+    converged and the calibrated threshold moves from seed to seed (docs/guard.md)"""
     batch_size: int = 1024
     """batch of both trainings"""
     net_arch: tuple[int, ...] = (64, 64)
@@ -297,9 +298,11 @@ def run_seed(cfg: Config, seed: int, out: str) -> dict[str, Any]:
     def accept(obs: np.ndarray) -> np.ndarray:
         return ~clean.low(monitors["clean"].score(torch.as_tensor(obs)).reliability[cfg.tap]).numpy()
 
-    omap = odd_map(accept)
-    table = map_accept_rates(omap)
-    m.update({f"odd/at_rest/{r}/{key}": v for r, d in table.items() for key, v in d.items()})
+    speed = float(np.median(np.hypot(*decode_observation(x_train.numpy())[1].T)))  # the training states' median speed
+    maps = {"at rest": odd_map(accept), f"heading for the goal at speed {speed:.1f}": odd_map(accept, speed=speed)}
+    for (name, omap), key in zip(maps.items(), ("at_rest", "heading")):
+        m.update({f"odd/{key}/{r}/{k_}": v for r, d in map_accept_rates(omap).items() for k_, v in d.items()})
+    m["odd/heading_speed"] = speed
     figure = None
     if cfg.figures:
         from reliability_wrapper.pointmass import plots
@@ -307,10 +310,11 @@ def run_seed(cfg: Config, seed: int, out: str) -> dict[str, Any]:
         path = Path(out) / f"odd_seed{seed}.png"
         path.parent.mkdir(parents=True, exist_ok=True)
         fb = score_map(visited, "fallback")
-        maps = {"at rest": omap, "visited from the grid": dataclasses.replace(fb, values=1.0 - fb.values, key="guard/accept")}
+        maps["visited from the grid starts"] = dataclasses.replace(fb, values=1.0 - fb.values, key="guard/accept")
         figure = str(plots.plot_score_maps(maps, path, vmin=0.0, vmax=1.0, title=f"seed {seed}: where the guard lets the policy act"))
     m["seconds"] = time.perf_counter() - t0
-    return {"metrics": m, "scores": scores, "thresholds": thresholds, "figure": figure, "odd_map": omap.values.tolist()}
+    return {"metrics": m, "scores": scores, "thresholds": thresholds, "figure": figure,
+            "odd_maps": {name: omap.values.tolist() for name, omap in maps.items()}}
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
@@ -326,7 +330,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         done = done_when(cfg, seeds, tr)
         summary = {"config": dataclasses.asdict(cfg), "seeds": {str(i): s["metrics"] for i, s in enumerate(seeds)},
                    "thresholds": {str(i): s["thresholds"] for i, s in enumerate(seeds)}, "aggregate": agg, "transfer": tr,
-                   "done_when": done, "odd_map_seed0": seeds[0]["odd_map"], "wall_time_s": time.perf_counter() - t0}
+                   "done_when": done, "odd_maps_seed0": seeds[0]["odd_maps"], "wall_time_s": time.perf_counter() - t0}
         (out / "summary.json").write_text(json.dumps(summary, indent=2))
         (out / "summary.md").write_text(markdown(cfg, agg, tr, done))
         for i, s in enumerate(seeds):

@@ -105,9 +105,11 @@ def markdown(cfg: Any, agg: dict[str, Any], tr: dict[str, float], done: dict[str
               "| clean estimators | " + " | ".join(f"{_cell(agg, f'clean/{k}/threshold', 1, 3)} (min {agg[f'clean/{k}/threshold']['min']:.3g}, "
                                                  f"max {agg[f'clean/{k}/threshold']['max']:.3g})" for k in KINDS) + " |"]
     lines += ["", "#### Operational domain: accept rate per region (guard by reliability, clean)", "",
-              "| region | at rest on a 42 x 42 grid | states visited from the grid starts |", "|---|---|---|"]
+              f"| region | at rest (42 x 42 cells) | heading for the goal at speed {_cell(agg, 'odd/heading_speed', 1, 2)} (42 x 42 cells) "
+              "| states visited from the grid starts |", "|---|---|---|---|"]
     for region in ("ring_q1", "ring_q2", "ring_q3", "ring_q4", "near_goal", "arena_other", "outside"):
-        lines.append(f"| {region} | {_cell(agg, f'odd/at_rest/{region}/accept_rate')} | {_cell(agg, f'odd/visited/{region}/accept_rate')} |")
+        lines.append(f"| {region} | {_cell(agg, f'odd/at_rest/{region}/accept_rate')} | {_cell(agg, f'odd/heading/{region}/accept_rate')} | "
+                     f"{_cell(agg, f'odd/visited/{region}/accept_rate')} |")
     lines += ["", "| criterion | reliability | RND |", "|---|---|---|"]
     for name, res in done.items():
         lines.append(f"| {name} | {'yes' if res['reliability'] else 'no'} | {'yes' if res['rnd'] else 'no'} |")

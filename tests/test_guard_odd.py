@@ -40,6 +40,16 @@ def test_odd_map_puts_each_decision_in_its_cell():
     assert table["ring_q4"]["accept_rate"] == 1.0 and table["ring_q3"]["accept_rate"] == 0.0
     assert map_accept_rates(m2)["ring_q3"]["accept_rate"] == 0.0 and map_accept_rates(m2)["ring_q2"]["accept_rate"] == 1.0
 
+    def heading(obs):  # moving at speed 3 straight for the goal, past frames consistent with it
+        pos, vel = decode_observation(obs)
+        np.testing.assert_allclose(np.hypot(*vel.T), 3.0, rtol=1e-5)
+        np.testing.assert_allclose((vel * pos).sum(1), -3.0 * np.hypot(*pos.T), rtol=1e-4)
+        past, _ = decode_observation(np.concatenate([obs[:, :4], obs[:, :4], obs[:, :4], obs[:, :4], obs[:, :4]], 1))
+        np.testing.assert_allclose(past, pos - 4 * vel, atol=1e-2)
+        return np.ones(len(obs), dtype=bool)
+
+    assert np.all(odd_map(heading, bins=6, speed=3.0).values == 1.0)
+
 
 @pytest.mark.slow
 def test_guard_benchmark_quick_writes_json_markdown_and_mlflow(tmp_path):

@@ -2,8 +2,8 @@
 
 Two views of the same decision:
 
-- :func:`odd_map`: the guard's accept decision for the point mass *at rest* at every cell
-  centre of a fine grid over the Eq. 13 extent (a :class:`~reliability_wrapper.pointmass.ScoreMap`
+- :func:`odd_map`: the guard's accept decision for the point mass at rest (or heading for the
+  goal at a given speed) at every cell centre of a fine grid over the Eq. 13 extent (a :class:`~reliability_wrapper.pointmass.ScoreMap`
   of 1 = accepted, 0 = fallback), ready for :func:`~reliability_wrapper.pointmass.plots.plot_score_map`;
 - :func:`regions`: named masks of the plane (each quadrant's ring, the rest of the arena, outside
   it, near the goal), for :func:`reliability_wrapper.guard.accept_rates`, the same table any
@@ -16,11 +16,13 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+import torch
 
 from ..guard import accept_rates
-from .env import RING_INNER, RING_OUTER, observation_from_state
+from .env import RING_INNER, RING_OUTER
 from .regions import inside_arena, on_ring
 from .rollout import GRID_EXTENT, RolloutResult, ScoreMap
+from .sampler import consistent_frames
 
 #: ``accept(obs) -> (n,)`` booleans, True where the policy may act (e.g. ``~guard.decide(...)``).
 AcceptFn = Callable[[np.ndarray], Any]
@@ -53,13 +55,19 @@ def odd_map(
     accept: AcceptFn,
     bins: int = 42,
     extent: tuple[float, float, float, float] = GRID_EXTENT,
+    speed: float = 0.0,
     batch_size: int = 4096,
 ) -> ScoreMap:
-    """The guard's decision for the point mass at rest at each cell centre (1 accepted, 0 fallback).
+    """The guard's decision for the point mass at each cell centre (1 accepted, 0 fallback).
+
+    The state at each centre is at rest (``speed=0``, the frame stack right after a reset) or
+    heading straight for the goal at ``speed`` with its past frames rolled back at that velocity
+    (:func:`~reliability_wrapper.pointmass.consistent_frames`).
 
     :param accept: ``accept(obs) -> (n,)`` booleans for ``(n, 20)`` float32 observations.
     :param bins: cells per axis.
     :param extent: ``(xmin, xmax, ymin, ymax)``.
+    :param speed: speed toward the goal (the task's terminal speed is 5).
     :param batch_size: observations per call of ``accept``.
     :return: the map (``values[j, i]``: row = y bin, column = x bin), counts 1 per cell.
     """
@@ -67,7 +75,8 @@ def odd_map(
     xc, yc = (x_edges[:-1] + x_edges[1:]) / 2, (y_edges[:-1] + y_edges[1:]) / 2
     ys, xs = np.meshgrid(yc, xc, indexing="ij")
     pos = np.stack([xs.ravel(), ys.ravel()], axis=1)
-    obs = observation_from_state(pos, np.zeros_like(pos))
+    heading = -pos / np.maximum(np.hypot(pos[:, :1], pos[:, 1:]), 1e-9)
+    obs = consistent_frames(torch.as_tensor(pos), torch.as_tensor(speed * heading)).to(torch.float32).numpy()
     acc = np.concatenate([_bools(accept(obs[i : i + batch_size])) for i in range(0, len(obs), batch_size)])
     return ScoreMap(acc.reshape(bins, bins).astype(np.float64), np.ones((bins, bins), dtype=np.int64), x_edges, y_edges, "guard/accept")
 
