@@ -1,4 +1,5 @@
-"""Adapters for RL libraries: ``integrations.sb3`` (stable-baselines3) and ``integrations.torchrl``.
+"""Adapters for RL libraries: ``integrations.sb3`` (stable-baselines3), ``integrations.torchrl`` and
+``integrations.gymnasium`` (the guard's env wrapper).
 
 Importing this package imports neither library; import the submodule you need.
 Each submodule fails at import with a one-line install hint when its library is absent.
