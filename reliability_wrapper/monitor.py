@@ -7,6 +7,7 @@ Sign convention: ``reliability`` is larger = more trustworthy, in ``[0, 1]``;
 from __future__ import annotations
 
 import contextlib
+import copy
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -19,6 +20,7 @@ from .estimator import ReliabilityEstimator
 from .keys import BOTH, INPUT, LOSS, RELIABILITY, RND, flat_key, term_key
 from .fused import FusedScorer, all_finite, fused_update
 from .rnd import RNDEstimator
+from ._pair import restoring
 from .samplers import as_sampler, draw, observe
 from .types import SamplerLike
 from .taps import TapSet, TapSpec, input_of
@@ -50,6 +52,15 @@ def _with_both(scores: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     if len(scores) > 1:
         scores[BOTH] = torch.stack(list(scores.values())).mean(0)
     return scores
+
+
+@contextlib.contextmanager
+def _naming(where: str) -> Iterator[None]:
+    """Prefix an estimator's input or update error with the tap it belongs to."""
+    try:
+        yield
+    except ReliabilityInputError as exc:
+        raise type(exc)(f"{where}: {exc}") from exc
 
 
 def _flatten(x: torch.Tensor) -> torch.Tensor:
@@ -111,20 +122,23 @@ class ReliabilityMonitor(nn.Module):
         self.generator = torch.Generator().manual_seed(self.seed)
         self.taps = TapSet(taps if taps is not None else {"input": input_of(policy)}).attach()
         try:
-            probe = example if example is not None else draw(self.sampler, 2, torch.Generator().manual_seed(self.seed))
+            probe = example if example is not None else self._draw(2, torch.Generator().manual_seed(self.seed))
+            probe = torch.as_tensor(probe) if not isinstance(probe, torch.Tensor) else probe
+            #: shape of one observation (from the sampler's draws or ``example``); batches must match it
+            self.obs_shape = tuple(probe.shape[1:])
             with torch.no_grad(), self._eval_mode():
                 _, feats = self._run(self._to_policy(probe))
+            self.feature_sizes = {name: int(_flatten(f).shape[-1]) for name, f in feats.items()}
+            ekw, rkw = dict(estimator_kwargs or {}), dict(rnd_kwargs or {})
+            self.reliability = nn.ModuleDict()
+            self.rnd = nn.ModuleDict()
+            for i, (name, size) in enumerate(self.feature_sizes.items()):
+                self.reliability[name] = ReliabilityEstimator(size, **{"seed": self.seed + i, **ekw})
+                if rnd:
+                    self.rnd[name] = RNDEstimator(size, **{"seed": self.seed + 1000 + i, **rkw})
         except BaseException:
             self.taps.detach()
             raise
-        self.feature_sizes = {name: int(_flatten(f).shape[-1]) for name, f in feats.items()}
-        ekw, rkw = dict(estimator_kwargs or {}), dict(rnd_kwargs or {})
-        self.reliability = nn.ModuleDict()
-        self.rnd = nn.ModuleDict()
-        for i, (name, size) in enumerate(self.feature_sizes.items()):
-            self.reliability[name] = ReliabilityEstimator(size, **{"seed": self.seed + i, **ekw})
-            if rnd:
-                self.rnd[name] = RNDEstimator(size, **{"seed": self.seed + 1000 + i, **rkw})
         self.to(feats[next(iter(feats))].device)
         self.fused = bool(fused)
         self.input_factor = True
@@ -141,9 +155,52 @@ class ReliabilityMonitor(nn.Module):
             for m, mode in was:
                 m.training = mode
 
+    def _draw(self, n: int, generator: torch.Generator) -> torch.Tensor:
+        """``n`` sampler draws, checked: a sampler's NaN is the sampler's fault, not the caller's."""
+        x = draw(self.sampler, n, generator)
+        if not all_finite(x):
+            bad = int((~torch.isfinite(x.reshape(n, -1)).all(1)).sum())
+            fitted = callable(getattr(self.sampler, "observe", None))
+            why = " (it is fitted to the trained observations: are they of a sane scale?)" if fitted else ""
+            raise ReliabilityInputError(f"sampler {self.sampler!r} returned NaN or inf in {bad} of {n} rows{why}; fix the sampler")
+        return x
+
+    def _observations(self, obs: Any, name: str = "observations", *, train: bool = False) -> torch.Tensor:
+        """``obs`` as a ``(batch, *obs_shape)`` floating tensor (numpy and sequences converted).
+
+        :raises ReliabilityInputError: on an unconvertible, non-floating, wrongly shaped or
+            (for training) empty batch.
+        """
+        if not isinstance(obs, torch.Tensor):
+            try:
+                obs = torch.as_tensor(obs)
+            except (TypeError, ValueError, RuntimeError) as exc:
+                raise ReliabilityInputError(f"{name}: cannot convert {type(obs).__name__} to a tensor ({exc})") from exc
+        if not obs.is_floating_point():
+            raise ReliabilityInputError(
+                f"{name}: expected floating-point observations (as the sampler returns), got dtype {obs.dtype}; "
+                "cast them explicitly (e.g. obs.float()) if the values are meant as observations"
+            )
+        batched = obs.dim() == len(self.obs_shape) + 1 and tuple(obs.shape[1:]) == self.obs_shape
+        if not batched and not (not train and tuple(obs.shape) == self.obs_shape):
+            raise ReliabilityInputError(
+                f"{name}: expected a batch of shape (batch, {', '.join(map(str, self.obs_shape))}), got shape {tuple(obs.shape)}"
+            )
+        if train and obs.shape[0] == 0:
+            raise ReliabilityInputError(f"{name}: an update needs a non-empty batch, got shape {tuple(obs.shape)}")
+        if not all_finite(obs):
+            rows = obs.reshape(-1, *self.obs_shape).flatten(1) if obs.numel() else obs.reshape(0, 1)
+            bad = int((~torch.isfinite(rows).all(1)).sum())
+            raise ReliabilityInputError(f"{name}: {bad} of {len(rows)} rows contain NaN or inf; scores are undefined there")
+        return obs
+
     def _to_policy(self, obs: torch.Tensor) -> torch.Tensor:
+        """``obs`` on the policy's device, floating values cast to its floating dtype."""
         p = next(self.policy.parameters(), None)
-        return obs.to(p.device) if p is not None and isinstance(obs, torch.Tensor) else obs
+        if p is None or not isinstance(obs, torch.Tensor):
+            return obs
+        dtype = p.dtype if obs.is_floating_point() and p.is_floating_point() else obs.dtype
+        return obs.to(device=p.device, dtype=dtype)
 
     def _run(self, obs: Any) -> tuple[Any, dict[str, torch.Tensor]]:
         if isinstance(obs, torch.Tensor) and obs.is_floating_point() and not all_finite(obs):
@@ -167,7 +224,7 @@ class ReliabilityMonitor(nn.Module):
     def score_features(self, features: Mapping[str, torch.Tensor]) -> MonitorOutput:
         """Scores of captured features (see :meth:`capture`); ``output`` is ``None``."""
         gate = INPUT if self.input_factor and INPUT in self.reliability else None
-        if self.fused:
+        if self.fused and all(f.shape[0] > 0 for f in features.values()):  # empty batches: unfused path
             scores = self._scorer(features, gate)
             if scores is not None:  # None: untrained (exact 0 needs the unfused path) or not fusable
                 return MonitorOutput(None, *scores)
@@ -180,13 +237,19 @@ class ReliabilityMonitor(nn.Module):
         return MonitorOutput(None, _with_both(rel), _with_both(unc))
 
     def score(self, obs: Any) -> MonitorOutput:
-        """Run the policy once on ``obs`` and score every tap from that one pass.
+        """Run the policy once on ``obs``, in eval mode, and score every tap from that one pass.
 
-        :param obs: an observation batch as the policy takes it.
+        The policy runs in eval mode (as in :meth:`update`, and as SB3's ``predict`` does),
+        so dropout does not draw and BatchNorm's running statistics do not move; each
+        module's training flag is restored afterwards. An empty batch gives empty scores.
+
+        :param obs: a ``(batch, *obs_shape)`` floating batch (numpy accepted; one unbatched
+            observation is scored as a batch of one).
         :return: the policy output with reliability (and RND uncertainty) per tap and ``"both"``.
+        :raises ReliabilityInputError: on a non-floating, wrongly shaped or non-finite batch.
         """
-        with torch.no_grad():
-            out, feats = self._run(self._to_policy(torch.as_tensor(obs) if not isinstance(obs, torch.Tensor) else obs))
+        with torch.no_grad(), self._eval_mode():
+            out, feats = self._run(self._to_policy(self._observations(obs)))
         scores = self.score_features(feats)
         scores.output = out
         return scores
@@ -194,8 +257,13 @@ class ReliabilityMonitor(nn.Module):
     # -- training ----------------------------------------------------------------
     def features(self, obs: torch.Tensor) -> dict[str, torch.Tensor]:
         """Tap features of ``obs`` from the policy's current weights (eval mode, no grad)."""
+        obs = self._observations(obs)
         with torch.no_grad(), self._eval_mode():
             return {k: _flatten(v) for k, v in self._run(self._to_policy(obs))[1].items()}
+
+    def irrelevant_like(self, obs: torch.Tensor) -> torch.Tensor:
+        """As many sampler draws as ``obs`` has rows (monitor's generator), on its device and dtype."""
+        return self._draw(obs.shape[0], self.generator).to(device=obs.device, dtype=obs.dtype)
 
     def update(self, obs: torch.Tensor, irrelevant: torch.Tensor | None = None) -> dict[str, float]:
         """One update of every estimator from a batch of trained observations.
@@ -203,25 +271,59 @@ class ReliabilityMonitor(nn.Module):
         Trained features come from ``obs``, irrelevant ones from as many sampler draws
         (or ``irrelevant``) passed through the same policy, in one forward pass.
 
+        All or nothing (:meth:`transaction`): if one estimator refuses its step (a batch
+        whose values overflow its networks, see :func:`~reliability_wrapper._pair.guarded_update`),
+        the steps the others took in this call, the sampler's fitted statistics and the
+        generator are restored, and the error names the tap.
+
+        :param obs: ``(batch, *obs_shape)`` floating observations the policy was trained on.
+        :param irrelevant: ``(m, *obs_shape)`` irrelevant observations; default ``batch`` sampler draws.
         :return: ``{"<term>/reliability/<tap>": float, "loss/rnd/<tap>": float}`` (:mod:`reliability_wrapper.keys`).
+        :raises ReliabilityInputError: on a bad batch (:class:`~reliability_wrapper.ReliabilityUpdateError`
+            when a step was refused); the estimators are then unchanged.
         """
-        obs = torch.as_tensor(obs) if not isinstance(obs, torch.Tensor) else obs
-        if obs.dim() == 0 or obs.shape[0] == 0:
-            raise ReliabilityInputError(f"update needs a non-empty batch of observations, got shape {tuple(obs.shape)}")
-        observe(self.sampler, obs)  # samplers fitted to the trained observations (ShellSampler)
-        if irrelevant is None:
-            irrelevant = draw(self.sampler, obs.shape[0], self.generator)
-        irrelevant = irrelevant.to(device=obs.device, dtype=obs.dtype) if obs.is_floating_point() else irrelevant
+        obs = self._observations(obs, train=True)
+        if irrelevant is not None:
+            irrelevant = self._observations(irrelevant, "irrelevant", train=True).to(device=obs.device, dtype=obs.dtype)
         n = obs.shape[0]
-        feats = self.features(torch.cat([obs, irrelevant]))
         logs: dict[str, float] = {}
-        for name, est in self.reliability.items():
-            f = feats[name]
-            for term, value in (fused_update(est, f[:n], f[n:]) if self.fused else est.update(f[:n], f[n:])).items():
-                logs[term_key(term, RELIABILITY, name)] = value
-        for name, est in self.rnd.items():
-            logs[term_key(LOSS, RND, name)] = est.update(feats[name][:n])["loss"]
+        with self.transaction():
+            observe(self.sampler, obs)  # samplers fitted to the trained observations (ShellSampler)
+            if irrelevant is None:
+                irrelevant = self.irrelevant_like(obs)
+            feats = self.features(torch.cat([obs, irrelevant]))
+            for name, est in self.reliability.items():
+                f = feats[name]
+                with _naming(flat_key(RELIABILITY, name)):
+                    terms = fused_update(est, f[:n], f[n:]) if self.fused else est.update(f[:n], f[n:])
+                for term, value in terms.items():
+                    logs[term_key(term, RELIABILITY, name)] = value
+            for name, est in self.rnd.items():
+                with _naming(flat_key(RND, name)):
+                    logs[term_key(LOSS, RND, name)] = est.update(feats[name][:n])["loss"]
         return logs
+
+    @contextlib.contextmanager
+    def transaction(self) -> Iterator[None]:
+        """Undo everything an update changed if the block fails.
+
+        Restored on any error inside the block: every estimator, exactly as on entry
+        (:func:`~reliability_wrapper._pair.restoring`), the statistics a sampler with an
+        ``observe`` method fitted (its attributes, deep-copied on entry), and the
+        generator of the irrelevant draws.
+        """
+        fitted = callable(getattr(self.sampler, "observe", None)) and hasattr(self.sampler, "__dict__")
+        sampler_state = copy.deepcopy(vars(self.sampler)) if fitted else None
+        generator_state = self.generator.get_state()
+        try:
+            with restoring([*self.reliability.values(), *self.rnd.values()]):
+                yield
+        except BaseException:
+            if sampler_state is not None:
+                vars(self.sampler).clear()
+                vars(self.sampler).update(sampler_state)
+            self.generator.set_state(generator_state)
+            raise
 
     def config_dict(self) -> dict[str, Any]:
         """What a checkpoint manifest records about this monitor."""

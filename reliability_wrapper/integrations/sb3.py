@@ -20,6 +20,7 @@ Typical use::
 from __future__ import annotations
 
 import os
+import warnings
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -38,7 +39,8 @@ except ImportError as exc:  # pragma: no cover - exercised only without SB3
         "reliability_wrapper.integrations.sb3 needs stable-baselines3: pip install 'reliability-wrapper[sb3]'"
     ) from exc
 
-from ..checkpoint import load_checkpoint, read_manifest, save_checkpoint
+from .._validation import ReliabilityInputError, ReliabilityUpdateError
+from ._sb3_sidecar import load_monitor, monitor_path, monitor_settings, save_monitor, zip_path_of
 from ..monitor import ReliabilityMonitor
 from ..samplers import Sampler, ShellSampler
 from ..types import SamplerLike
@@ -55,9 +57,6 @@ __all__ = [
     "policy_forward",
     "save_monitor",
 ]
-
-SUFFIX = ".reliability.safetensors"
-
 
 def _last_linear(module: nn.Module, what: str) -> nn.Linear:
     linears = [m for m in module.modules() if isinstance(m, nn.Linear)]
@@ -182,6 +181,11 @@ class ReliabilityCallback(BaseCallback):
     (off-policy) or the current rollout buffer (on-policy). Indices come from a dedicated
     ``numpy.random.Generator`` seeded from the monitor's seed, so the agent's learning is
     unchanged. Logs ``<term>/reliability/<tap>`` and ``loss/rnd/<tap>`` (:mod:`reliability_wrapper.keys`) through SB3's logger.
+    Observations are taken as the agent sees them (normalised under ``VecNormalize``). An
+    update the estimators refuse (:class:`~reliability_wrapper.ReliabilityUpdateError`: the
+    batch would make their weights non-finite; they are left exactly as before) is skipped,
+    so the agent's ``learn()`` goes on: it is counted in ``skipped``, logged as
+    ``skipped_updates``, and the first one raises a ``RuntimeWarning``.
 
     :param monitor: the monitor built on this agent (see :func:`make_monitor`).
     :param train_freq: calls of ``_on_step`` (vector-env steps) between updates. The default 64
@@ -213,6 +217,7 @@ class ReliabilityCallback(BaseCallback):
         self.gradient_steps, self.learning_starts = gradient_steps, learning_starts
         self.rng = np.random.default_rng([monitor.seed, 0x5B3])
         self.updates = 0
+        self.skipped = 0
         self.last_logs: dict[str, float] = {}
         self._pending = 0
 
@@ -235,13 +240,23 @@ class ReliabilityCallback(BaseCallback):
         return buf.observations, buf.buffer_size if buf.full else buf.pos
 
     def sample(self) -> torch.Tensor | None:
-        """``batch_size`` buffer observations as the policy's tensor, or ``None`` if the buffer is empty."""
+        """``batch_size`` buffer observations as the policy sees them, or ``None`` if the buffer is empty.
+
+        With ``VecNormalize`` the policy sees normalised observations: a replay buffer holds
+        the raw ones (SB3 normalises them when it samples), so they are normalised here with
+        the agent's current statistics (``model.get_vec_normalize_env()``); a rollout buffer
+        already holds what the policy saw.
+        """
         obs, filled = self._buffer()
         if filled == 0:
             return None
         rows = self.rng.integers(0, filled, size=self.batch_size)
         envs = self.rng.integers(0, obs.shape[1], size=self.batch_size)
-        return self.model.policy.obs_to_tensor(obs[rows, envs])[0]
+        batch = obs[rows, envs]
+        vec_normalize = self.model.get_vec_normalize_env()
+        if vec_normalize is not None and isinstance(getattr(self.model, "replay_buffer", None), ReplayBuffer):
+            batch = vec_normalize.normalize_obs(batch)
+        return self.model.policy.obs_to_tensor(batch)[0]
 
     def _on_step(self) -> bool:
         if self.num_timesteps < self.learning_starts:
@@ -252,9 +267,16 @@ class ReliabilityCallback(BaseCallback):
             batch = self.sample()
             if batch is None:
                 break
-            self.last_logs = self.monitor.update(batch)
-            self.updates += 1
             self._pending -= 1
+            try:
+                self.last_logs = self.monitor.update(batch)
+            except ReliabilityUpdateError as exc:  # refused: the estimators are exactly as before
+                self.skipped += 1
+                self.logger.record("skipped_updates", self.skipped)
+                if self.skipped == 1:
+                    warnings.warn(f"ReliabilityCallback skipped an update (counted in .skipped): {exc}", RuntimeWarning, stacklevel=2)
+                continue
+            self.updates += 1
             for key, value in self.last_logs.items():
                 self.logger.record_mean(key, value)
         return True
@@ -291,23 +313,33 @@ class ReliableModel:
         observation: np.ndarray,
         state: tuple[np.ndarray, ...] | None = None,
         episode_start: np.ndarray | None = None,
-        deterministic: bool = True,
+        deterministic: bool = False,
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None, dict[str, dict[str, np.ndarray]]]:
-        """``model.predict`` plus scores: the action is bit-identical to the unwrapped agent's.
+        """``model.predict`` plus scores, with SB3's signature and defaults.
 
-        The taps capture inside ``model.predict``'s own forward pass. DQN with
+        ``model.predict`` runs exactly once, with the same arguments, so the action is the
+        one the unwrapped agent returns from the same random state (bit-identical when
+        ``deterministic=True``; with ``False`` it draws from torch's and numpy's global
+        streams exactly as SB3 does). The taps capture inside that forward pass. DQN with
         ``deterministic=False`` may act at random without running the network; it then gets
-        one extra monitor pass (SB3 draws its epsilon from numpy's global stream as usual).
+        one extra monitor pass, which draws nothing. Observations are checked before
+        ``model.predict`` runs, so NaN or inf gets this library's error for every algorithm.
 
         :param observation: one observation or a VecEnv batch ``(n_envs, *obs_shape)``.
         :param state: recurrent state, passed through.
         :param episode_start: passed through.
-        :param deterministic: passed through.
+        :param deterministic: passed through (SB3's default, ``False``).
         :return: ``(action, state, info)`` with ``info["reliability"][tap]`` (higher = more
             trustworthy) and ``info["rnd"][tap]`` (RND, higher = less known), each
             ``(n_envs,)`` for a batch and a 0-d array for a single observation.
         """
         obs_tensor, vectorized = self.model.policy.obs_to_tensor(observation)
+        if isinstance(obs_tensor, torch.Tensor) and obs_tensor.is_floating_point() and not bool(torch.isfinite(obs_tensor).all()):
+            bad = int((~torch.isfinite(obs_tensor.reshape(len(obs_tensor), -1)).all(1)).sum())
+            raise ReliabilityInputError(
+                f"observation: {bad} of {len(obs_tensor)} rows contain NaN or inf; the agent's action and its "
+                "reliability are undefined there"
+            )
         if isinstance(self.model, DQN) and not deterministic:
             action, state = self.model.predict(observation, state, episode_start, deterministic)
             scores = self.monitor.score(obs_tensor)
@@ -326,7 +358,7 @@ class ReliableModel:
 
         :return: the two paths.
         """
-        zip_path = _zip(path)
+        zip_path = zip_path_of(path)
         self.model.save(zip_path)
         return zip_path, save_monitor(self.monitor, zip_path)
 
@@ -353,52 +385,16 @@ class ReliableModel:
         :param load_kwargs: more keyword arguments of ``algo.load``.
         :return: the agent and its monitor, with the saved estimator weights and optimiser state.
         """
-        zip_path = _zip(path)
+        zip_path = zip_path_of(path)
         model = algo.load(zip_path, env=env, **load_kwargs)
-        side = monitor_path(zip_path)
-        config = read_manifest(side)["config"]
-        monitor = make_monitor(
-            model,
-            sampler,
-            taps=taps(model) if taps is not None else None,
-            rnd=bool(config["rnd"]),
-            estimator_kwargs=_kwargs(config["reliability"]),
-            rnd_kwargs=_kwargs(config["rnd"]) if config["rnd"] else None,
-            seed=int(config["seed"]),
-        )
-        load_monitor(zip_path, monitor)
+        settings = monitor_settings(zip_path, model.policy)
+        monitor = make_monitor(model, sampler, taps=taps(model) if taps is not None else None, **settings)
+        try:
+            load_monitor(zip_path, monitor)
+        except BaseException:
+            monitor.detach()
+            raise
         return cls(model, monitor=monitor)
-
-
-def _kwargs(per_tap: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
-    first = dict(next(iter(per_tap.values())))
-    return {k: v for k, v in first.items() if k not in ("in_features", "seed", "custom_network")}
-
-
-def _zip(path: str | os.PathLike[str]) -> Path:
-    path = Path(path)
-    return path if path.suffix == ".zip" else path.with_name(path.name + ".zip")
-
-
-def monitor_path(model_path: str | os.PathLike[str]) -> Path:
-    """``agent.zip`` (or ``agent``) -> ``agent.reliability.safetensors``, beside the SB3 zip."""
-    zip_path = _zip(model_path)
-    return zip_path.with_name(zip_path.name[: -len(".zip")] + SUFFIX)
-
-
-def save_monitor(monitor: ReliabilityMonitor, model_path: str | os.PathLike[str]) -> Path:
-    """Save the monitor's estimators beside the SB3 zip ``model_path``.
-
-    :return: the checkpoint path.
-    """
-    return save_checkpoint(monitor, monitor_path(model_path))
-
-
-def load_monitor(model_path: str | os.PathLike[str], into: ReliabilityMonitor) -> ReliabilityMonitor:
-    """Load the estimators saved beside the SB3 zip ``model_path`` into ``into`` (hashes verified)."""
-    loaded = load_checkpoint(monitor_path(model_path), into=into)
-    assert isinstance(loaded, ReliabilityMonitor)
-    return loaded
 
 
 # -- run-time guard --------------------------------------------------------------------------
