@@ -1,22 +1,29 @@
 """The whole paper on the point-mass task, end to end, logged to MLflow.
 
-    python benchmarks/pointmass_full.py            # 3 seeds, about 10 minutes on 2 cores
+    python benchmarks/pointmass_full.py            # 3 seeds, both cores (--workers N to choose)
     python benchmarks/pointmass_full.py --quick    # every phase, small budgets, 1 seed
     mlflow ui --backend-store-uri sqlite:///mlflow.db
 
-Per seed: a DQN on the full ring with reliability and RND estimators on its input and
-features (trained from the replay buffer, never touching the DQN), evaluated before and
-after training on the 441 starts of Eq. 13; four quadrant models (Eq. 19); switching
-among them by reliability, by lowest RND uncertainty, by highest max-Q and at random;
-two irrelevant-state samplers compared on the same data. Then the paper's claims are
-checked across seeds and everything lands in ``summary.json``, ``summary.md``, PNG
-figures and one MLflow parent run with a child run per model and switching rule.
+Per seed, as two independent jobs (``common.run_jobs``, one process each):
+
+- *full*: a DQN on the full ring with reliability and RND estimators on its input and
+  features (trained from the replay buffer, never touching the DQN), evaluated before and
+  after training on the 441 starts of Eq. 13; two irrelevant-state samplers compared.
+- *pools*: four quadrant models (Eq. 19), each retrained until it solves its own quadrant;
+  an untrained model and an anti-goal model (trained on the negated reward); a competence
+  monitor per model (docs/switching.md); every model alone, then switching in three pools
+  under five rules, from the ring and from the grid.
+
+Then the claims are checked in code across seeds and everything lands in ``summary.json``,
+``summary.md``, PNG figures and one MLflow parent run with a child run per model and per
+pool and rule.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import resource
 import time
 from collections.abc import Callable
@@ -27,27 +34,55 @@ from typing import Any
 import numpy as np
 import torch
 
-from reliability_wrapper import BoxSampler, ReliabilityMonitor, ReliabilitySwitch, by_reliability, by_rnd
+from reliability_wrapper import BoxSampler
 from reliability_wrapper.pointmass import OBS_DIM, ConsistentStateSampler, grid_starts, ring_starts
 from reliability_wrapper.pointmass import RolloutResult, rollout, score_map
 from reliability_wrapper.integrations.mlflow import DEFAULT_TRACKING_URI, RunLogger
 from reliability_wrapper.metrics import auroc, goal_ratio_by_bin, spearman
 from reliability_wrapper.pointmass import inside_arena, on_ring, outside_arena
 
-from common import TRAINERS, AgentConfig, cli, q_values, scored_policy
+import pools
+from common import TRAINERS, AgentConfig, cli, run_jobs, scored_policy
+from pointmass_claims import check_claims, markdown
 
 TAPS = ("input", "features", "both")
-RULES = ("reliability", "rnd", "max_q", "random")
+MODELS = (*pools.QUADRANTS, "untrained", "anti_goal")
 
 
 @dataclass
 class Config(AgentConfig):
-    """Benchmark settings; the agent's own (DQN, estimators) come from :class:`AgentConfig`."""
+    """Benchmark settings; the agent's own (DQN, estimators) come from :class:`AgentConfig`.
 
+    The DQN defaults here were chosen by measurement (docs/switching.md): 16 env copies,
+    [128, 128] and up to 120k steps solve a quadrant in most trainings; a quadrant model that
+    does not is retrained on a fresh seed (``attempts``).
+    """
+
+    full_steps: int = 120_000
+    quadrant_steps: int = 120_000
+    n_envs: int = 16
+    net_arch: tuple[int, ...] = (128, 128)
+    estimator_every: int = 16
     seeds: int = 3
     """number of seeds, run as 0 .. seeds-1"""
+    workers: int = 0
+    """worker processes for the independent jobs (two per seed); 0: the machine's cores"""
     ring_starts: int = 256
     """random ring starts for the ring evaluations (the grid always has 441)"""
+    own_starts: int = 256
+    """ring starts of a quadrant model's own quadrant that decide whether it solved it"""
+    solved_ratio: float = 0.98
+    """a quadrant model counts as solved when it reaches the goal from this fraction of its own starts"""
+    attempts: int = 3
+    """trainings (fresh seeds) of a quadrant model until it solves its quadrant; the last is kept"""
+    anti_goal_steps: int = 30_000
+    """environment steps of the anti-goal model (negated reward, no early stop)"""
+    competence_starts: int = 256
+    """training starts rolled out to collect the successful episodes' states (competence monitors)"""
+    competence_eps: float = 0.1
+    """random-action probability in those roll-outs (a wider cover of the successful paths)"""
+    competence_updates: int = 300
+    """estimator updates of each competence monitor"""
     samplers: tuple[str, ...] = ("consistent", "box")
     """irrelevant-state samplers compared on the full model (the first one is the main one)"""
     tracking_uri: str = DEFAULT_TRACKING_URI
@@ -57,14 +92,15 @@ class Config(AgentConfig):
     out: str = "runs/pointmass_full"
     """directory for figures, summary.json and summary.md"""
     figures: bool = True
-    """write PNG figures (about 1 s each)"""
+    """write PNG figures of seed 0 (about 1 s each)"""
     quick: bool = False
     """every phase with small budgets and one seed (under 2 minutes)"""
 
     def quick_budget(self) -> Config:
         return dataclasses.replace(
-            self, seeds=1, full_steps=6_000, quadrant_steps=3_000, learning_starts=1_000, ring_starts=32,
-            estimator_every=2, estimator_batch=256, check_every=2_000, final_estimator_updates=50,
+            self, seeds=1, full_steps=6_000, quadrant_steps=3_000, learning_starts=1_000, ring_starts=32, own_starts=32,
+            estimator_every=2, estimator_batch=256, check_every=2_000, final_estimator_updates=50, attempts=1,
+            anti_goal_steps=2_000, competence_starts=32, competence_updates=30, n_envs=8,
         )
 
 
@@ -75,26 +111,6 @@ def make_sampler(name: str) -> Callable[[int, torch.Generator], torch.Tensor]:
     if name == "box":
         return BoxSampler([-1.0] * OBS_DIM, [1.0] * OBS_DIM)
     raise ValueError(f"unknown sampler {name!r}; choose consistent or box")
-
-
-# -- policies for the roll-outs -------------------------------------------------------
-def switch_policy(monitors: list[ReliabilityMonitor], rule: str, seed: int):
-    """A :class:`ReliabilitySwitch` over the quadrant models with one of the four rules."""
-    g = torch.Generator().manual_seed(seed)
-    criteria = {
-        "reliability": by_reliability("both"),
-        "rnd": by_rnd("both"),
-        "max_q": lambda outs: torch.stack([q_values(o.output).max(-1).values for o in outs], 1),
-        "random": lambda outs: torch.rand((len(outs[0].output), len(outs)), generator=g),
-    }
-    switch = ReliabilitySwitch(monitors, criterion=criteria[rule], act=lambda out: q_values(out).argmax(-1))
-
-    def act(obs: np.ndarray):
-        out = switch(torch.as_tensor(obs))
-        rel = torch.stack([o.reliability["both"] for o in out.outputs], 1)
-        return out.action.numpy(), {"switch/index": out.index.double().numpy(), "reliability/both": rel.max(1).values.numpy()}
-
-    return act
 
 
 # -- metrics ---------------------------------------------------------------------------
@@ -131,28 +147,22 @@ def score_metrics(grid: RolloutResult, untrained: RolloutResult | None) -> dict[
     return m
 
 
-def outcome_metrics(result: RolloutResult, prefix: str) -> dict[str, float]:
-    reached = result.reached
-    return {
-        f"{prefix}/success_rate": float(reached.mean()),
-        f"{prefix}/steps_to_goal": float(np.nanmean(result.steps_to_goal)) if reached.any() else float("nan"),
-        f"{prefix}/return": float(result.returns.mean()),
-    }
-
-
-# -- one seed ---------------------------------------------------------------------------
+# -- one job ----------------------------------------------------------------------------
 @dataclass
 class SeedResult:
+    """What one job hands back (plain data: it crosses process boundaries)."""
+
     runs: dict[str, dict[str, float]] = field(default_factory=dict)
     figures: dict[str, list[Path]] = field(default_factory=dict)
-    grids: dict[str, RolloutResult] = field(default_factory=dict)
+    starts: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    """run -> (start reliability, reached) on the grid, for claim (d)"""
     timings: dict[str, float] = field(default_factory=dict)
 
-
-def _progress(items, desc: str):
-    from tqdm.auto import tqdm
-
-    return tqdm(items, desc=desc, leave=False, disable=None)
+    def merge(self, other: SeedResult) -> SeedResult:
+        for mine, theirs in ((self.runs, other.runs), (self.figures, other.figures), (self.starts, other.starts),
+                             (self.timings, other.timings)):
+            mine.update(theirs)
+        return self
 
 
 def _phase(res: SeedResult, seed: int, name: str, t0: float) -> None:
@@ -179,60 +189,95 @@ def figures_for(res: SeedResult, run: str, grid: RolloutResult, untrained: Rollo
     res.figures[run] = figs
 
 
-def run_seed(cfg: Config, seed: int, out: Path) -> SeedResult:
-    train = TRAINERS[cfg.framework]
-    res = SeedResult()
-    ring = ring_starts(cfg.ring_starts, np.random.default_rng(10_000 + seed))
-    grid = grid_starts()
+def _alone(policy, ring: np.ndarray, grid: np.ndarray, record: bool) -> tuple[dict[str, float], RolloutResult]:
+    g = rollout(policy, grid, record_trajectories=record)
+    r = rollout(policy, ring, record_trajectories=False)
+    return {**pools.outcome(g, "grid"), **pools.outcome(r, "ring")}, g
 
+
+def run_full(cfg: Config, seed: int, out: Path) -> SeedResult:
+    """The full-ring model: claims (a)-(c) and the sampler comparison."""
+    res = SeedResult()
     t0 = time.perf_counter()
-    full = train(cfg, seed, None, {name: make_sampler(name) for name in cfg.samplers})
+    full = TRAINERS[cfg.framework](cfg, seed, None, {name: make_sampler(name) for name in cfg.samplers})
     _phase(res, seed, "train full ring model", t0)
     t0 = time.perf_counter()
     main, extra = full.monitors[cfg.samplers[0]], {n: full.monitors[n] for n in cfg.samplers[1:]}
-    g = rollout(scored_policy(main, extra), grid)
-    r = rollout(scored_policy(main), ring, record_trajectories=False)
-    metrics = {**score_metrics(g, full.untrained), **outcome_metrics(g, "grid"), **outcome_metrics(r, "ring"), **full.stats}
-    res.runs["full"], res.grids["full"] = metrics, g
-    if cfg.figures:
+    ring = ring_starts(cfg.ring_starts, np.random.default_rng(10_000 + seed))
+    m, g = _alone(scored_policy(main, extra), ring, grid_starts(), True)
+    res.runs["full"] = {**score_metrics(g, full.untrained), **m, **full.stats}
+    if cfg.figures and seed == 0:
         figures_for(res, "full", g, full.untrained, out / f"seed{seed}" / "full")
     _phase(res, seed, "evaluate full ring model", t0)
-
-    t0 = time.perf_counter()
-    quads = [train(cfg, seed, q, {cfg.samplers[0]: make_sampler(cfg.samplers[0])}) for q in (1, 2, 3, 4)]
-    _phase(res, seed, "train quadrant models", t0)
-    t0 = time.perf_counter()
-    for q, agent in _progress(list(zip((1, 2, 3, 4), quads)), f"seed {seed}: evaluate quadrant models"):
-        mon = agent.monitors[cfg.samplers[0]]
-        gq = rollout(scored_policy(mon), grid)
-        rq = rollout(scored_policy(mon), ring, record_trajectories=False)
-        res.runs[f"quadrant{q}"] = {**score_metrics(gq, agent.untrained), **outcome_metrics(gq, "grid"), **outcome_metrics(rq, "ring"), **agent.stats}
-        res.grids[f"quadrant{q}"] = gq
-        if cfg.figures:
-            figures_for(res, f"quadrant{q}", gq, None, out / f"seed{seed}" / f"quadrant{q}")
-    _phase(res, seed, "evaluate quadrant models", t0)
-
-    t0 = time.perf_counter()
-    monitors = [a.monitors[cfg.samplers[0]] for a in quads]
-    for rule in _progress(RULES, f"seed {seed}: switching rules"):
-        gs = rollout(switch_policy(monitors, rule, seed), grid)
-        rs = rollout(switch_policy(monitors, rule, seed), ring, record_trajectories=False)
-        idx = gs.scores["switch/index"][gs.step_mask]
-        m = {**outcome_metrics(gs, f"switch/{rule}/grid"), **outcome_metrics(rs, f"switch/{rule}/ring")}
-        m[f"switch/{rule}/success_rate"] = m[f"switch/{rule}/ring/success_rate"]
-        m.update({f"switch/{rule}/share_model{i + 1}": float(np.mean(idx == i)) for i in range(len(monitors))})
-        res.runs[f"switch_{rule}"], res.grids[f"switch_{rule}"] = m, gs
-        if cfg.figures:
-            from reliability_wrapper.pointmass import plots
-
-            d = out / f"seed{seed}" / f"switch_{rule}"
-            d.mkdir(parents=True, exist_ok=True)
-            res.figures[f"switch_{rule}"] = [
-                plots.plot_trajectories(gs, d / "trajectories.png", title=f"switch by {rule}: trajectories"),
-                plots.plot_score_map(score_map(gs, "reliability/both"), d / "reliability.png", title=f"switch by {rule}: max reliability"),
-            ]
-    _phase(res, seed, "switching", t0)
     return res
+
+
+def run_pools(cfg: Config, seed: int, out: Path) -> SeedResult:
+    """Quadrant, untrained and anti-goal models alone, then every pool under every rule."""
+    import switch_figures
+
+    res, figs = SeedResult(), cfg.figures and seed == 0
+    train, name0 = TRAINERS[cfg.framework], cfg.samplers[0]
+    ring, grid = ring_starts(cfg.ring_starts, np.random.default_rng(10_000 + seed)), grid_starts()
+    t0 = time.perf_counter()
+    members: dict[str, pools.Member] = {}
+    for name in MODELS:
+        quadrant = pools.QUADRANTS.index(name) + 1 if name in pools.QUADRANTS else None
+        own = ring_starts(cfg.own_starts, np.random.default_rng(30_000 + seed), quadrant) if quadrant else None
+        agent, gate = pools.train_member(train, cfg, seed, name, name0, make_sampler(name0), own)
+        comp, cstats = pools.competence_monitor(agent, make_sampler(name0), quadrant, cfg, seed, cfg.competence_starts,
+                                                cfg.competence_eps, cfg.competence_updates)
+        members[name] = pools.Member(name, agent, agent.monitors[name0], comp, quadrant, {**gate, **cstats})
+    _phase(res, seed, "train pool models", t0)
+    t0 = time.perf_counter()
+    alone: dict[str, RolloutResult] = {}
+    for name, mem in members.items():
+        m, g = _alone(scored_policy(mem.paper, {"competence": mem.competence}), ring, grid, figs)
+        res.runs[name] = {**score_metrics(g, None), **m, **mem.agent.stats, **mem.competence_stats}
+        res.starts[name] = (g.start_scores["reliability/both"], g.reached)
+        alone[name] = g
+    _phase(res, seed, "evaluate models alone", t0)
+    t0 = time.perf_counter()
+    switched: dict[str, RolloutResult] = {}
+    for pool in pools.POOLS:
+        for rule in pools.RULES:
+            record = figs and rule in ("reliability", "competence")
+            res.runs[f"{pool}/{rule}"], g = pools.evaluate_pool(members, pool, rule, seed, ring, grid, record)
+            if record:
+                switched[f"{pool}/{rule}"] = g
+    _phase(res, seed, "switching", t0)
+    if figs:
+        d = out / f"seed{seed}" / "switching"
+        d.mkdir(parents=True, exist_ok=True)
+        quads = {n: alone[n] for n in pools.QUADRANTS}
+        comp = {n: _rekey(alone[n], "sampler_competence/reliability/both") for n in MODELS}
+        res.figures["quadrants/reliability"] = [
+            switch_figures.quadrant_trajectories(quads, d / "quadrant_trajectories.png", "quadrant models alone (Fig. 15)"),
+            switch_figures.reliability_maps(quads, d / "quadrant_reliability.png", "reliability per quadrant model (Fig. 16)"),
+            switch_figures.switch_trajectories({k: v for k, v in switched.items() if k.startswith("quadrants/")},
+                                               {k: pools.POOLS["quadrants"] for k in switched}, d / "switch_quadrants.png",
+                                               "switching the quadrant models (Fig. 17)"),
+        ]
+        res.figures["plus_anti_goal/reliability"] = [
+            switch_figures.switch_trajectories({k: v for k, v in switched.items() if not k.startswith("quadrants/")},
+                                               {k: pools.POOLS[k.split("/")[0]] for k in switched}, d / "switch_pools.png",
+                                               "pools with a bad member: paper's rule vs competence"),
+            switch_figures.reliability_maps(comp, d / "competence_reliability.png", "competence reliability per model"),
+        ]
+    return res
+
+
+def _rekey(result: RolloutResult, key: str) -> RolloutResult:
+    return dataclasses.replace(result, scores={"reliability/both": result.scores[key]})
+
+
+def run_job(cfg: Config, seed: int, part: str, out: str) -> SeedResult:
+    """One independent job (module level, plain arguments: it runs in a worker process)."""
+    torch.set_num_threads(1)
+    parts = {"full": run_full, "pools": run_pools}
+    if part not in parts:
+        raise ValueError(f"unknown part {part!r}; choose one of {sorted(parts)}")
+    return parts[part](cfg, seed, Path(out))
 
 
 # -- across seeds -----------------------------------------------------------------------
@@ -252,95 +297,21 @@ def aggregate(seeds: dict[int, SeedResult]) -> dict[str, dict[str, dict[str, flo
     return out
 
 
-def check_claims(agg: dict[str, Any], seeds: dict[int, SeedResult]) -> dict[str, dict[str, Any]]:
-    """The paper's claims (a)-(e), each with the numbers that decide it."""
-    full = agg["full"]
-    rel_untrained = max(full[f"reliability/{t}/untrained_max"]["max"] for t in TAPS)
-    rnd_untrained = min(full[f"rnd/{t}/untrained_min"]["min"] for t in TAPS)
-    rnd_max = [s.runs["full"]["rnd/both/trained_max"] for s in seeds.values()]
-    rel_ranges = [(s.runs["full"]["reliability/both/trained_min"], s.runs["full"]["reliability/both/trained_max"]) for s in seeds.values()]
-    pooled_s, pooled_r = [], []
-    for s in seeds.values():
-        for q in (1, 2, 3, 4):
-            gq = s.grids[f"quadrant{q}"]
-            pooled_s.append(gq.start_scores["reliability/both"])
-            pooled_r.append(gq.reached)
-    ps, pr = np.concatenate(pooled_s), np.concatenate(pooled_r).astype(float)
-    gr = goal_ratio_by_bin(ps, pr)
-    filled = [(lo, ratio) for lo, ratio, n in zip(gr.edges[:-1], gr.ratios, gr.counts) if n]
-    switching: dict[str, Any] = {}
-    for where in ("ring", "grid"):
-        best = max(agg[f"quadrant{q}"][f"{where}/success_rate"]["mean"] for q in (1, 2, 3, 4))
-        sw = {rule: agg[f"switch_{rule}"][f"switch/{rule}/{where}/success_rate"]["mean"] for rule in RULES}
-        switching[f"{where}_best_single_quadrant"] = best
-        switching.update({f"{where}_switch_{rule}": v for rule, v in sw.items()})
-        switching[f"{where}_reliability_at_least_best_single"] = sw["reliability"] >= best
-        switching.update({f"{where}_reliability_beats_{r}": sw["reliability"] > sw[r] for r in RULES if r != "reliability"})
-    rho = spearman(ps, pr) if len(np.unique(pr)) > 1 else float("nan")
-    return {
-        "a_untrained_zero": {
-            "holds": rel_untrained == 0.0 and rnd_untrained > 0.0,
-            "reliability_untrained_max": rel_untrained, "rnd_untrained_min": rnd_untrained,
-        },
-        "b_fixed_range": {  # needs two seeds at least to say anything about RND's range
-            "holds": (all(0.0 <= lo and hi <= 1.0 for lo, hi in rel_ranges) and max(rnd_max) > min(rnd_max))
-            if len(rnd_max) > 1 else None,
-            "rnd_trained_max_per_seed": rnd_max, "rnd_max_ratio_across_seeds": max(rnd_max) / min(rnd_max),
-            "reliability_range_per_seed": rel_ranges,
-        },
-        "c_separates": {
-            "holds": full["reliability/auroc_inside_vs_outside"]["mean"] > 0.5,
-            "reliability_auroc": full["reliability/auroc_inside_vs_outside"]["mean"],
-            "rnd_auroc": full["rnd/auroc_inside_vs_outside"]["mean"],
-        },
-        "d_goal_ratio_rises": {
-            "holds": bool(rho > 0 and filled[-1][1] >= filled[0][1]),
-            "spearman_quadrant_models": rho, "lowest_bin": filled[0], "highest_bin": filled[-1],
-        },
-        "e_switching": {"holds": all(v for k, v in switching.items() if isinstance(v, bool)), **switching},
-    }
-
-
-def markdown(agg: dict[str, Any], claims: dict[str, Any], n_seeds: int) -> str:
-    rows = [
-        ("full", "ring/success_rate"), ("full", "grid/success_rate"),
-        *[("full", f"{k}/{t}/auroc_inside_vs_outside") for k in ("reliability", "rnd") for t in TAPS],
-        *[("full", f"sampler_box/reliability/{t}/auroc_inside_vs_outside") for t in TAPS],
-        ("full", "reliability/untrained_max"), ("full", "rnd/untrained_min"), ("full", "rnd/trained_max"),
-        *[(f"quadrant{q}", "ring/success_rate") for q in (1, 2, 3, 4)],
-        *[(f"switch_{r}", f"switch/{r}/{w}/success_rate") for r in RULES for w in ("ring", "grid")],
-        *[(f"switch_{r}", f"switch/{r}/ring/steps_to_goal") for r in RULES],
-    ]
-    lines = [f"| run | metric | mean ± std over {n_seeds} seed(s) | min | max |", "|---|---|---|---|---|"]
-    for run, key in rows:
-        v = agg.get(run, {}).get(key)
-        if v:
-            lines.append(f"| {run} | `{key}` | {v['mean']:.4g} ± {v['std']:.2g} | {v['min']:.4g} | {v['max']:.4g} |")
-    lines += ["", "| claim | holds | evidence |", "|---|---|---|"]
-    for name, c in claims.items():
-        ev = ", ".join(f"{k}={_fmt(v)}" for k, v in c.items() if k != "holds")
-        verdict = {True: "yes", False: "no", None: "n/a"}[c["holds"]]
-        lines.append(f"| {name} | {verdict} | {ev} |")
-    return "\n".join(lines) + "\n"
-
-
-def _fmt(v: Any) -> str:
-    if isinstance(v, float):
-        return f"{v:.4g}"
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_fmt(x) for x in v) + "]"
-    return str(v)
-
-
 def log_to_mlflow(logger: RunLogger, cfg: Config, seeds: dict[int, SeedResult], agg: dict, out: Path) -> None:
+    """One child run per seed and model and per seed, pool and rule; the means on the parent."""
     for seed, res in seeds.items():
         for run, metrics in res.runs.items():
-            with logger.child(f"seed{seed}/{run}", {"seed": seed, "run": run}):
+            pool, _, rule = run.partition("/")
+            params = {"seed": seed, "run": run, **({"pool": pool, "rule": rule} if rule else {})}
+            with logger.child(f"seed{seed}/{run}", params):
                 logger.metrics(metrics)
                 for fig in res.figures.get(run, []):
                     logger.artifact(fig, "figures")
-    flat = {f"{key}": v["mean"] for run, metrics in agg.items() for key, v in metrics.items() if run in ("full",) or key.startswith("switch/")}
-    flat.update({f"{run}/{key}/std": v["std"] for run, metrics in agg.items() for key, v in metrics.items()})
+    flat = {f"{run}/{key}": v["mean"] for run, metrics in agg.items() for key, v in metrics.items()
+            if run == "full" or key.endswith("success_rate")}
+    flat.update({f"{key}": v["mean"] for key, v in agg.get("full", {}).items()})
+    flat.update({f"{run}/{key}/std": v["std"] for run, metrics in agg.items() for key, v in metrics.items()
+                 if key.endswith("success_rate")})
     logger.metrics(flat)
     for name in ("summary.json", "summary.md"):
         logger.artifact(out / name)
@@ -353,6 +324,8 @@ def parse_args(argv: list[str] | None = None) -> Config:
         raise SystemExit(f"--framework must be one of {sorted(TRAINERS)}, got {cfg.framework!r}")
     for name in cfg.samplers:
         make_sampler(name)
+    if cfg.attempts < 1 or cfg.workers < 0:
+        raise SystemExit(f"--attempts must be >= 1 and --workers >= 0, got {cfg.attempts} and {cfg.workers}")
     return cfg
 
 
@@ -364,18 +337,28 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     with logger.parent(params=dataclasses.asdict(cfg), tags={"benchmark": "pointmass_full"}):
-        seeds = {seed: run_seed(cfg, seed, out) for seed in range(cfg.seeds)}
+        jobs = [(cfg, seed, part, str(out)) for part in ("pools", "full") for seed in range(cfg.seeds)]  # heavy first
+        results = run_jobs(run_job, jobs, cfg.workers)
+        seeds = {seed: SeedResult() for seed in range(cfg.seeds)}
+        for (_, seed, _, _), res in zip(jobs, results):
+            seeds[seed].merge(res)
+        seeds = {s: dataclasses.replace(r, runs={k: r.runs[k] for k in ("full", *MODELS, *_pool_runs())}) for s, r in seeds.items()}
         agg = aggregate(seeds)
-        claims = check_claims(agg, seeds)
-        peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        claims = check_claims(agg, {s: r.runs for s, r in seeds.items()}, {s: r.starts for s, r in seeds.items()})
+        peak_mb = max(resource.getrusage(who).ru_maxrss for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)) / 1024
         summary = {
             "config": dataclasses.asdict(cfg),
+            "solved": {str(s): {q: bool(r.runs[q]["solved"]) for q in pools.QUADRANTS} for s, r in seeds.items()},
             "seeds": {str(s): r.runs for s, r in seeds.items()},
             "aggregate": agg,
             "claims": claims,
             "timings_s": {str(s): r.timings for s, r in seeds.items()},
             "wall_time_s": time.perf_counter() - t_start,
             "peak_memory_mb": peak_mb,
+            "cpu_time_s": sum(getattr(resource.getrusage(w), f) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)
+                              for f in ("ru_utime", "ru_stime")),
+            "workers": cfg.workers or os.cpu_count(),
+            "load_average_at_end": os.getloadavg(),
             "mlflow": {"tracking_uri": cfg.tracking_uri, "parent_run_id": logger.parent_id},
         }
         (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default))
@@ -383,9 +366,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         log_to_mlflow(logger, cfg, seeds, agg, out)
         logger.metrics({"wall_time_s": summary["wall_time_s"], "peak_memory_mb": peak_mb})
     print(markdown(agg, claims, cfg.seeds))
-    print(f"wall time {summary['wall_time_s']:.1f} s, peak memory (max RSS) {peak_mb:.0f} MiB; "
+    print(f"wall time {summary['wall_time_s']:.1f} s, peak memory (max RSS of one process) {peak_mb:.0f} MiB; "
           f"MLflow parent run {logger.parent_id} in {cfg.tracking_uri}")
     return summary
+
+
+def _pool_runs() -> list[str]:
+    return [f"{pool}/{rule}" for pool in pools.POOLS for rule in pools.RULES]
 
 
 def _json_default(o: Any) -> Any:
