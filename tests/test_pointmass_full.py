@@ -111,6 +111,10 @@ def test_unreachable_tracking_server_fails_before_training(tmp_path):
 def test_bad_flags_are_named(tmp_path):
     with pytest.raises(SystemExit):
         pointmass_full.parse_args(["--framework", "jax"])
+    with pytest.raises(SystemExit, match="--attempts must be >= 1"):
+        pointmass_full.parse_args(["--attempts", "0"])
+    with pytest.raises(ValueError, match="unknown part 'half'"):
+        pointmass_full.run_job(pointmass_full.Config(), 0, "half", str(tmp_path))
     with pytest.raises(ValueError, match="unknown sampler 'noise'"):
         pointmass_full.parse_args(["--samplers", "consistent", "noise"])
     with pytest.raises(TrackingUnavailableError, match="plain file store"):
