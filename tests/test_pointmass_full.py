@@ -54,7 +54,7 @@ def test_parent_and_child_runs_with_named_metrics(quick_run):
         child = children[f"seed0/{run}"].data
         pool, rule = run.split("/")
         assert child.params["pool"] == pool and child.params["rule"] == rule
-        assert {"ring/success_rate", "grid/success_rate", "ring/steps_to_goal" if "ring/steps_to_goal" in summary["seeds"]["0"][run] else "ring/return",
+        assert {"ring/success_rate", "grid/success_rate", "ring/return", "grid/return",
                 *(f"grid/share/{m}" for m in pools.POOLS[pool]), "ring/share_q1/quadrant1"} <= set(child.metrics), run
     for q in pools.QUADRANTS:
         assert {"own_quadrant/success_rate", "solved", "attempts", "competence/states"} <= set(children[f"seed0/{q}"].data.metrics)
