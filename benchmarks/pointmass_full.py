@@ -37,7 +37,7 @@ import torch
 from reliability_wrapper import BoxSampler
 from reliability_wrapper.pointmass import OBS_DIM, ConsistentStateSampler, grid_starts, ring_starts
 from reliability_wrapper.pointmass import RolloutResult, rollout, score_map
-from reliability_wrapper.integrations.mlflow import DEFAULT_TRACKING_URI, RunLogger
+from reliability_wrapper.integrations.mlflow import DEFAULT_TRACKING_URI, RunLogger, log_comparison
 from reliability_wrapper.metrics import auroc, goal_ratio_by_bin, spearman
 from reliability_wrapper.pointmass import inside_arena, on_ring, outside_arena
 
@@ -157,10 +157,12 @@ class SeedResult:
     starts: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     """run -> (start reliability, reached) on the grid, for claim (d)"""
     timings: dict[str, float] = field(default_factory=dict)
+    comparison: dict[str, tuple[float, float]] = field(default_factory=dict)
+    """run -> (mean reliability along the grid roll-outs, grid goal ratio), for the parent's comparison"""
 
     def merge(self, other: SeedResult) -> SeedResult:
         for mine, theirs in ((self.runs, other.runs), (self.figures, other.figures), (self.starts, other.starts),
-                             (self.timings, other.timings)):
+                             (self.timings, other.timings), (self.comparison, other.comparison)):
             mine.update(theirs)
         return self
 
@@ -189,6 +191,10 @@ def figures_for(res: SeedResult, run: str, grid: RolloutResult, untrained: Rollo
     res.figures[run] = figs
 
 
+def _point(g: RolloutResult) -> tuple[float, float]:
+    return float(np.nanmean(g.scores["reliability/both"][g.step_mask])), g.goal_ratio
+
+
 def _alone(policy, ring: np.ndarray, grid: np.ndarray, record: bool) -> tuple[dict[str, float], RolloutResult]:
     g = rollout(policy, grid, record_trajectories=record)
     r = rollout(policy, ring, record_trajectories=False)
@@ -206,6 +212,7 @@ def run_full(cfg: Config, seed: int, out: Path) -> SeedResult:
     ring = ring_starts(cfg.ring_starts, np.random.default_rng(10_000 + seed))
     m, g = _alone(scored_policy(main, extra), ring, grid_starts(), True)
     res.runs["full"] = {**score_metrics(g, full.untrained), **m, **full.stats}
+    res.comparison["full"] = _point(g)
     if cfg.figures and seed == 0:
         figures_for(res, "full", g, full.untrained, out / f"seed{seed}" / "full")
     _phase(res, seed, "evaluate full ring model", t0)
@@ -235,6 +242,7 @@ def run_pools(cfg: Config, seed: int, out: Path) -> SeedResult:
         m, g = _alone(scored_policy(mem.paper, {"competence": mem.competence}), ring, grid, figs)
         res.runs[name] = {**score_metrics(g, None), **m, **mem.agent.stats, **mem.competence_stats}
         res.starts[name] = (g.start_scores["reliability/both"], g.reached)
+        res.comparison[name] = _point(g)
         alone[name] = g
     _phase(res, seed, "evaluate models alone", t0)
     t0 = time.perf_counter()
@@ -243,6 +251,7 @@ def run_pools(cfg: Config, seed: int, out: Path) -> SeedResult:
         for rule in pools.RULES:
             record = figs and rule in ("reliability", "competence")
             res.runs[f"{pool}/{rule}"], g = pools.evaluate_pool(members, pool, rule, seed, ring, grid, record)
+            res.comparison[f"{pool}/{rule}"] = _point(g)
             if record:
                 switched[f"{pool}/{rule}"] = g
     _phase(res, seed, "switching", t0)
@@ -307,6 +316,9 @@ def log_to_mlflow(logger: RunLogger, cfg: Config, seeds: dict[int, SeedResult], 
                 logger.metrics(metrics)
                 for fig in res.figures.get(run, []):
                     logger.artifact(fig, "figures")
+    log_comparison(logger, {  # reliability ("both") over the states visited from the 441 grid starts vs their goal ratio
+        f"seed{seed}/{run}": point for seed, res in seeds.items() for run, point in res.comparison.items()
+    }, labels=("mean reliability along the grid roll-outs", "goal ratio from the grid starts"))
     flat = {f"{run}/{key}": v["mean"] for run, metrics in agg.items() for key, v in metrics.items()
             if run == "full" or key.endswith("success_rate")}
     flat.update({f"{key}": v["mean"] for key, v in agg.get("full", {}).items()})

@@ -14,7 +14,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from ._pair import PairEstimator, check_common
+from ._pair import PairEstimator, check_config
 from .networks import DEFAULT_HIDDEN, DEFAULT_OUT, mlp, resolve_seed, seeded
 from .standardizer import RunningStandardizer
 
@@ -122,13 +122,10 @@ class ReliabilityEstimator(PairEstimator):
         seed: int | None = None,
     ) -> None:
         super().__init__()
-        check_common(in_features, lr)
-        if lam < 0:
-            raise ValueError(f"lam must be >= 0, got {lam}")
-        if p <= 0:
-            raise ValueError(f"p must be > 0, got {p}")
-        if forget_weight < 0:
-            raise ValueError(f"forget_weight must be >= 0, got {forget_weight}")
+        in_features, hidden, out_features = check_config(
+            in_features, hidden, out_features, lr, lam=lam, p=p, forget_weight=forget_weight,
+            far_decay=far_decay, stats_momentum=stats_momentum,
+        )
         if far_decay is not None and not standardize:
             raise ValueError("far_decay needs standardize=True (the factor is computed from the z-scores)")
         self.seed = resolve_seed(seed)
@@ -203,7 +200,8 @@ class ReliabilityEstimator(PairEstimator):
             (a 1-d tensor is a batch of one; float64 etc. are cast; int/bool rejected).
         :return: ``(batch,)`` tensor.
         """
-        return self(self._check(x))
+        x = self._check(x)
+        return self(x) if len(x) else x.new_zeros(0)
 
     # -- training --------------------------------------------------------------
     def regularizer(self) -> torch.Tensor:
@@ -223,8 +221,8 @@ class ReliabilityEstimator(PairEstimator):
         :param irrelevant: generated irrelevant states (reliability is lowered there).
         :return: ``{"loss", "improve", "forget", "regularizer"}``; ``loss`` is their weighted sum.
         """
-        trained = self._check(trained, "trained")
-        irrelevant = self._check(irrelevant, "irrelevant")
+        trained = self._check_train(trained, "trained")
+        irrelevant = self._check_train(irrelevant, "irrelevant")
         rel_t = self.score(trained, train=True)
         rel_i = self.score(irrelevant, train=True)
         improve = -rel_t.mean()
@@ -243,9 +241,13 @@ class ReliabilityEstimator(PairEstimator):
         The reference never changes.
 
         :return: the loss terms as floats.
+        :raises ReliabilityUpdateError: if the step would leave weights non-finite (nothing changes).
         """
-        self.observe(self._check(trained, "trained"))
-        return self._step(self.loss(trained, irrelevant))
+        def terms() -> dict[str, torch.Tensor]:
+            self.observe(self._check_train(trained, "trained"))  # inside the guard: restored on refusal
+            return self.loss(trained, irrelevant)
+
+        return self._update(terms)
 
     def extra_repr(self) -> str:
         c = self.config

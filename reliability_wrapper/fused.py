@@ -56,6 +56,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from ._pair import guarded_update
 from ._validation import as_batch
 from .keys import BOTH
 from .estimator import ReliabilityEstimator, softsign_distance
@@ -376,23 +377,22 @@ def fused_update(est: ReliabilityEstimator, trained: Any, irrelevant: Any) -> di
     :param irrelevant: generated irrelevant states.
     :return: the loss terms as floats, as :meth:`ReliabilityEstimator.update`.
     """
-    t = est._check(trained, "trained")
-    i = est._check(irrelevant, "irrelevant")
-    est.observe(t)
-    z, factor = est.prepare(torch.cat([t, i]))
-    with torch.no_grad():
-        ref = est.reference(z)
-    rel = softsign_distance(ref, est.evaluator(z), train=True)
-    if factor is not None:
-        rel = rel * factor
-    n = t.shape[0]
-    improve = -rel[:n].mean()
-    forget = rel[n:].mean()
-    reg = est.regularizer()
-    loss = improve + est.config["forget_weight"] * forget + reg
-    est.optimizer.zero_grad(set_to_none=True)
-    loss.backward()
-    est.optimizer.step()
-    est.updates_ += 1
-    terms = {"loss": loss, "improve": improve, "forget": forget, "regularizer": reg}
-    return {k: float(v.detach()) for k, v in terms.items()}
+    t = est._check_train(trained, "trained")
+    i = est._check_train(irrelevant, "irrelevant")
+
+    def terms() -> dict[str, torch.Tensor]:
+        est.observe(t)  # inside the guard: a refused step restores the statistics too
+        z, factor = est.prepare(torch.cat([t, i]))
+        with torch.no_grad():
+            ref = est.reference(z)
+        rel = softsign_distance(ref, est.evaluator(z), train=True)
+        if factor is not None:
+            rel = rel * factor
+        n = t.shape[0]
+        improve = -rel[:n].mean()
+        forget = rel[n:].mean()
+        reg = est.regularizer()
+        loss = improve + est.config["forget_weight"] * forget + reg
+        return {"loss": loss, "improve": improve, "forget": forget, "regularizer": reg}
+
+    return guarded_update(est, terms)
