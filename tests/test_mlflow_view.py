@@ -97,7 +97,7 @@ def test_parent_holds_the_comparison_chart_and_table(quick):
     assert [r["run"] for r in rows] == [row[0].strip() for row in table]
     rho = parent.data.metrics.get("compare/spearman")
     assert rho is None or -1.0 <= rho <= 1.0
-    assert "Spearman rank correlation across the 9 runs" in md
+    assert f"Spearman rank correlation across the {len(RUNS)} runs" in md
 
 
 def _logger(tmp_path, name="unit") -> RunLogger:
