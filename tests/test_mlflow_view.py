@@ -14,6 +14,7 @@ import mlflow
 import pytest
 
 import pointmass_full
+import pools
 from reliability_wrapper.integrations.mlflow import (
     COMPARE_GOAL_RATIO,
     COMPARE_RELIABILITY,
@@ -27,7 +28,7 @@ from reliability_wrapper.integrations.mlflow import (
     log_comparison,
 )
 
-RUNS = ["full", "quadrant1", "quadrant2", "quadrant3", "quadrant4", *(f"switch_{r}" for r in pointmass_full.RULES)]
+RUNS = ["full", *pointmass_full.MODELS, *(f"{p}/{r}" for p in pools.POOLS for r in pools.RULES)]
 
 
 @pytest.fixture(scope="module")
@@ -66,8 +67,7 @@ def test_every_child_has_reliability_and_goal_ratio_side_by_side(quick):
     for name, run in children.items():
         m = run.data.metrics
         assert 0.0 <= m[COMPARE_RELIABILITY] <= 1.0 and 0.0 <= m[COMPARE_GOAL_RATIO] <= 1.0, name
-        rule = name.split("switch_")[1] if "switch_" in name else None
-        grid_ratio = m[f"switch/{rule}/grid/success_rate" if rule else "grid/success_rate"]
+        grid_ratio = m["grid/success_rate"]
         assert m[COMPARE_GOAL_RATIO] == pytest.approx(grid_ratio, abs=5e-5), name  # the same roll-outs
     # the two names sort next to each other among every metric a child has
     keys = sorted(children["seed0/full"].data.metrics)
@@ -97,7 +97,7 @@ def test_parent_holds_the_comparison_chart_and_table(quick):
     assert [r["run"] for r in rows] == [row[0].strip() for row in table]
     rho = parent.data.metrics.get("compare/spearman")
     assert rho is None or -1.0 <= rho <= 1.0
-    assert "Spearman rank correlation across the 9 runs" in md
+    assert f"Spearman rank correlation across the {len(RUNS)} runs" in md
 
 
 def _logger(tmp_path, name="unit") -> RunLogger:
