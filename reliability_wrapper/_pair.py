@@ -1,7 +1,13 @@
-"""Plumbing shared by the two-network estimators: checks, device, one optimiser step."""
+"""Plumbing shared by the two-network estimators: checks, device, and the one optimiser step.
+
+Every training path (:meth:`ReliabilityEstimator.update`, :meth:`RNDEstimator.update`,
+:meth:`ReliabilityMonitor.update` fused or not, the SB3 callback and the TorchRL loss,
+which go through the monitor) ends in :func:`train_step`.
+"""
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import torch
@@ -48,8 +54,31 @@ class PairEstimator(nn.Module):
 
     def _step(self, terms: dict[str, torch.Tensor]) -> dict[str, float]:
         """One optimiser step on ``terms["loss"]``; the frozen network never moves."""
-        self.optimizer.zero_grad(set_to_none=True)
-        terms["loss"].backward()
-        self.optimizer.step()
-        self.updates_ += 1
-        return {k: float(v.detach()) for k, v in terms.items()}
+        return train_step([(self, terms)])[0]
+
+
+def train_step(steps: Sequence[tuple[PairEstimator, Mapping[str, torch.Tensor]]]) -> list[dict[str, float]]:
+    """One optimiser step of several estimators on their own losses, in one backward pass.
+
+    Each estimator's ``terms["loss"]`` depends on its own trained network only, so the
+    gradient of their sum is every estimator's own gradient; then each estimator's own
+    optimiser steps and its ``updates_`` grows by one. The frozen networks never move.
+
+    :param steps: ``(estimator, terms)`` pairs; ``terms`` holds a differentiable ``"loss"``
+        and any other scalars to report.
+    :return: per estimator, its terms as floats (read with one device synchronisation).
+    """
+    ests = [est for est, _ in steps]
+    for est in ests:
+        est.optimizer.zero_grad(set_to_none=True)
+    losses = [terms["loss"] for _, terms in steps]
+    (losses[0] if len(losses) == 1 else torch.stack(losses).sum()).backward()
+    for est in ests:
+        est.optimizer.step()
+        est.updates_ += 1
+    values = torch.stack([v.detach().reshape(()) for _, terms in steps for v in terms.values()]).tolist()
+    out, i = [], 0
+    for _, terms in steps:
+        out.append(dict(zip(terms, values[i : i + len(terms)])))
+        i += len(terms)
+    return out

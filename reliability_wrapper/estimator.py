@@ -39,6 +39,11 @@ class _AbsOneSidedGrad(torch.autograd.Function):
         return grad * torch.where(x < 0, -1.0, 1.0).to(grad.dtype)
 
 
+def one_sided_abs(x: torch.Tensor) -> torch.Tensor:
+    """``|x|`` with sub-gradient +1 at 0 (see :class:`_AbsOneSidedGrad`), for the training loss."""
+    return _AbsOneSidedGrad.apply(x)
+
+
 def softsign_distance(reference_out: torch.Tensor, evaluator_out: torch.Tensor, *, train: bool = False) -> torch.Tensor:
     """Eq. 14 for a batch: ``softsign(mean_k |Ref_k - Evalu_k|)`` per row, in ``[0, 1]``.
 
@@ -58,7 +63,7 @@ def softsign_distance(reference_out: torch.Tensor, evaluator_out: torch.Tensor, 
     if diff.dim() == 1:
         diff = diff.unsqueeze(-1)
     diff = diff.flatten(1)
-    dist = (_AbsOneSidedGrad.apply(diff) if train else diff.abs()).mean(dim=1)
+    dist = (one_sided_abs(diff) if train else diff.abs()).mean(dim=1)
     rel = dist / (1.0 + dist)
     if train:
         return rel

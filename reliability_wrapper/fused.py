@@ -1,167 +1,102 @@
-"""Fused scoring: every estimator pair of a monitor evaluated in one or a few stacked passes.
+"""The packed path: every estimator pair of a monitor scored, and trained, as block-structured networks.
 
 Sign convention: reliability is **higher = more trustworthy**, in ``[0, 1]``; RND
 uncertainty is **higher = less known**, unbounded. The unfused path
-(:meth:`ReliabilityEstimator.reliability`, :meth:`RNDEstimator.uncertainty`) is the
-reference implementation; this module computes the same numbers to float tolerance.
+(:meth:`ReliabilityEstimator.reliability`, :meth:`RNDEstimator.uncertainty`,
+:meth:`~ReliabilityEstimator.loss`) is the reference implementation; this module computes
+the same numbers to float tolerance.
 
-How. A reliability estimator and an RND estimator are each a *pair* of networks
-``(a, b)`` of one shape reading the same input, and both scores are functions of the
-difference ``d = b(x) - a(x)`` only (``softsign(mean |d|)`` and ``mean d^2``). For
-default MLPs (:func:`~reliability_wrapper.networks.mlp`) the pairs of a group are
-stacked so that
+How. A reliability estimator and an RND estimator are each a *pair* of networks of one
+shape reading one tap, and both scores are functions of the pair's difference only
+(``softsign(mean |d|)``, ``mean d^2``). :mod:`~reliability_wrapper._packing` lays the
+networks of all pairs of one architecture out as one block-structured network (layer 0
+one ``addmm`` over every tap, later layers one ``baddbmm`` each), in batch-last layout
+(activations ``(units, N)``, so bias adds and reductions run along long rows).
 
-- the first layers of every network become one ``addmm`` (their weights concatenated
-  row-wise; for inputs of several taps, block-diagonally over the concatenated input),
-- hidden layers become one ``baddbmm`` over the stacked networks,
-- the output layers of a pair compute ``d`` directly: ``[h_a, h_b] @ [-W_a, W_b]^T +
-  (bias_b - bias_a)``, one ``baddbmm`` for all pairs (``addmm`` for one), with the multiply-adds of the
-  two separate output layers and no more.
+- Scoring runs both networks of every pair in one pass, and the output layers compute
+  the difference directly: ``d = [-W_a, W_b] [h_a; h_b] + (b_b - b_a)``, the
+  multiply-adds of the two output layers and no more; softsign and the reductions run
+  in place on the packed block.
+- Training (:meth:`PackedEstimators.loss`) runs the frozen networks of all pairs in one
+  pass without grad and the trained networks in one pass with grad, laid out alike, so
+  an untrained pair's difference is exactly 0 (as in the unfused loss, whose one-sided
+  sub-gradient then starts the training), and one backward pass trains every estimator
+  (:func:`~reliability_wrapper._pair.train_step`).
 
 Small batches are bound by dispatch, so up to ``stack_rows`` (512) rows all taps go
-through a single group (block-diagonal first layer: some wasted multiply-adds, half the
-ops; measured faster up to 256 rows on a 2-core CPU); larger batches use one group per
-tap (no wasted multiply-adds).
+through one group (layer 0 block-diagonal over the concatenated taps: wasted
+multiply-adds, fewer operations); larger batches use one group per tap.
 
-Staying in sync. The stacked weights are copies, rebuilt lazily whenever any
-parameter's version counter or storage changes (an optimiser step, ``load_state_dict``,
-``.to()``, ``p.data = ...``) or an estimator's ``updates_`` buffer changes, so the
-fused path sees every update and checkpoints need nothing new.
+Staying in sync. Scoring's packed weights are copies, rebuilt lazily whenever any
+parameter's or buffer's version counter or storage changes (an optimiser step,
+``load_state_dict``, ``.to()``, ``p.data = ...``, running statistics), so the packed path
+sees every update and checkpoints need nothing new. Training packs afresh each step
+(differentiably, from the parameters themselves).
 
-Exact zero. Concatenated GEMMs may round the reference and evaluator rows differently,
-so ``d`` is not guaranteed to be exactly 0 when the two networks are equal. While any
-reliability estimator has ``updates_ == 0`` the scorer therefore declines (returns
-``None``) and the caller uses the unfused path, which is exactly 0 for every finite
-input. Rows whose stacked pass overflows (non-finite ``d``) get reliability 0 (the
-unfused path may give 1 where only the difference overflows) and RND uncertainty
-saturates at float max, as unfused.
-
-Training (:func:`fused_update`). The reference needs no gradient, so stacking it with
-the evaluator would only add backward work; a fused update instead runs each network
-once over the trained and irrelevant rows together (two passes instead of four).
+Exact zero. The scoring pass's concatenated products may round the two networks of a
+pair differently, so while any reliability estimator has ``updates_ == 0`` the scorer
+declines (returns ``None``) and the caller uses the unfused path, which is exactly 0 for
+every finite input. Rows whose pass overflows (non-finite ``d``) get reliability 0 and
+RND uncertainty saturates at float max, as unfused.
 
 Only MLPs shaped like :func:`~reliability_wrapper.networks.mlp` with at least one hidden
-layer (``Linear`` layers alternating with one elementwise activation of
-:data:`~reliability_wrapper.networks.ACTIVATIONS`, user networks of that shape included)
-are fused; with any other network the scorer declines and the unfused path runs.
+layer are packed (user networks of that shape included); with any other network the
+packed path declines and the unfused one runs.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
 from typing import Any
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
+from ._packing import Pair, groups_of, mlp_layers, pack, pairs_of, run, softsign_, standardizer_of
+from ._pair import train_step
 from ._validation import as_batch
-from .keys import BOTH
-from .estimator import ReliabilityEstimator, softsign_distance
-from .networks import ACTIVATIONS
+from .estimator import ReliabilityEstimator, one_sided_abs
+from .keys import BOTH, RELIABILITY, RND
 from .rnd import RNDEstimator
 
-_ACTS = tuple(ACTIVATIONS.values())
+__all__ = ["PackedEstimators", "all_finite", "fused_update", "mlp_layers"]
+
+Terms = dict[tuple[str, str], dict[str, torch.Tensor]]
 
 
-def mlp_layers(net: nn.Module) -> tuple[list[nn.Linear], nn.Module] | None:
-    """The ``Linear`` layers and the activation of a default-shaped MLP, else ``None``.
-
-    :param net: a network, e.g. an estimator's reference.
-    :return: ``(linears, activation)`` for ``Sequential(Linear, act, ..., Linear)`` whose
-        activations are all alike (same type and settings, not in-place).
-    """
-    if not isinstance(net, nn.Sequential) or len(net) % 2 == 0:
-        return None
-    mods = list(net)
-    linears, acts = mods[0::2], mods[1::2]
-    if not all(type(m) is nn.Linear and m.bias is not None for m in linears):
-        return None
-    if not all(isinstance(a, _ACTS) and not getattr(a, "inplace", False) for a in acts):
-        return None
-    if len({repr(a) for a in acts}) > 1:
-        return None
-    return linears, (acts[0] if acts else nn.Identity())
+def _offsets(taps: list[str], widths: Mapping[str, int]) -> tuple[dict[str, tuple[int, int]], int]:
+    offsets, total = {}, 0
+    for t in taps:
+        offsets[t], total = (total, total + widths[t]), total + widths[t]
+    return offsets, total
 
 
-@dataclass(frozen=True)
-class _Pair:
-    """Networks ``a`` and ``b`` whose difference ``b(x) - a(x)`` a score needs."""
+class _ScoreGroup:
+    """Pairs of one architecture, both networks of each in one pass; weights are detached copies."""
 
-    kind: str  # "reliability" or "rnd"
-    tap: str
-    a: list[nn.Linear]
-    b: list[nn.Linear]
-    act: nn.Module
-
-    @property
-    def arch(self) -> tuple[Any, ...]:
-        return (tuple(m.out_features for m in self.a), repr(self.act))
-
-
-def _softsign_(h: torch.Tensor) -> torch.Tensor:
-    return h.div_(h.abs().add_(1.0))
-
-
-class _Group:
-    """Pairs of one architecture, evaluated together; weights are detached copies.
-
-    :param pairs: the pairs, reliability ones first.
-    :param taps: the taps whose concatenated features form the group's input, in order.
-    :param widths: feature width per tap.
-    """
-
-    def __init__(self, pairs: list[_Pair], taps: list[str], widths: Mapping[str, int]) -> None:
+    def __init__(self, pairs: list[Pair], taps: list[str], widths: Mapping[str, int], centres: Mapping[str, torch.Tensor]) -> None:
         self.pairs, self.taps = pairs, taps
+        self.offsets, total = _offsets(taps, widths)
         act = pairs[0].act
-        self.act = _softsign_ if isinstance(act, nn.Softsign) else act
-        first = pairs[0].a
-        p, h1 = len(pairs), first[0].out_features
-        offsets, total = {}, 0
-        for t in taps:
-            offsets[t], total = total, total + widths[t]
-        ref = first[0].weight
-        # batch-last layout throughout, h^T = W h^T + b: every activation is (units, N) with N
-        # contiguous, so bias adds and reductions run along long rows and no reshape copies
-        w1 = torch.zeros(2 * p * h1, total, dtype=ref.dtype, device=ref.device)
-        b1 = torch.empty(2 * p * h1, 1, dtype=ref.dtype, device=ref.device)
-        for i, pair in enumerate(pairs):
-            lo, hi = offsets[pair.tap], offsets[pair.tap] + widths[pair.tap]
-            for j, net in enumerate((pair.a, pair.b)):
-                rows = slice((2 * i + j) * h1, (2 * i + j + 1) * h1)
-                w1[rows, lo:hi] = net[0].weight.detach()
-                b1[rows, 0] = net[0].bias.detach()
-        self.w1, self.b1 = w1, b1
-        self.hidden: list[tuple[torch.Tensor, torch.Tensor]] = []
-        nets = [n for pair in pairs for n in (pair.a, pair.b)]
-        for k in range(1, len(first) - 1):
-            w = torch.stack([n[k].weight.detach() for n in nets])  # (2P, h_out, h_in)
-            b = torch.stack([n[k].bias.detach() for n in nets]).unsqueeze(2)  # (2P, h_out, 1)
-            self.hidden.append((w, b))
-        # output layers compute the difference: d^T = [-W_a, W_b] @ [h_a; h_b]^T + (bias_b - bias_a)
-        self.wl = torch.stack([torch.cat([-pr.a[-1].weight.detach(), pr.b[-1].weight.detach()], 1) for pr in pairs])
-        self.bl = torch.stack([(pr.b[-1].bias - pr.a[-1].bias).detach() for pr in pairs]).unsqueeze(2)
-        self.n_rel = sum(pr.kind == "reliability" for pr in pairs)
-        self.rel_taps = [pr.tap for pr in pairs if pr.kind == "reliability"]
-        self.unc_taps = [pr.tap for pr in pairs if pr.kind != "reliability"]
-        self.out = float(first[-1].out_features)
+        self.act = softsign_ if isinstance(act, nn.Softsign) else act
+        with torch.no_grad():
+            layers = pack(pairs, "both", self.offsets, total, centres)
+            (self.w1, self.b1), self.hidden = layers[0], layers[1:-1]
+            w, b = layers[-1]  # (2P, out, h): pair i's networks at 2i (frozen) and 2i + 1 (trained)
+            self.wl, self.bl = torch.cat([-w[0::2], w[1::2]], 2), b[1::2] - b[0::2]
+        self.n_rel = sum(pr.kind == RELIABILITY for pr in pairs)
+        self.rel_taps = [pr.tap for pr in pairs if pr.kind == RELIABILITY]
+        self.unc_taps = [pr.tap for pr in pairs if pr.kind != RELIABILITY]
+        self.out = float(pairs[0].frozen[-1].out_features)
+        self.factors = [(i, *self.offsets[pr.tap], pr.standardizer) for i, pr in enumerate(pairs) if pr.has_factor]
 
-    def scores(self, x: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None]:
-        """``(reliability (R, N), uncertainty (U, N))`` of the group's pairs, reliability first."""
-        d = self.diff(x)
-        r = u = None
-        if self.n_rel:
-            # softsign(mean_k |d|) = s / (k + s) with s = sum_k |d|; overflow (NaN) -> 0
-            s = (d[: self.n_rel] if self.unc_taps else d).abs().sum(1)
-            r = torch.nan_to_num_(s.div_(s + self.out), nan=0.0)
-        if self.unc_taps:
-            big = torch.finfo(d.dtype).max
-            u = torch.nan_to_num_((d[self.n_rel :] if self.n_rel else d).square().mean(1), nan=big, posinf=big)
-        return r, u
+    def tensors(self) -> list[torch.Tensor]:
+        return [self.w1, self.b1, self.wl, self.bl, *[t for wb in self.hidden for t in wb]]
 
     def diff(self, x: torch.Tensor) -> torch.Tensor:
-        """``(P, out, N)`` differences ``b(x) - a(x)`` of every pair, from ``(N, in_total)`` inputs."""
+        """``(P, out, N)`` differences ``trained(x) - frozen(x)`` of every pair, from ``(N, in_total)`` centred inputs."""
         n, p = x.shape[0], len(self.pairs)
         h = self.act(torch.addmm(self.b1, self.w1, x.t()))  # (2P h1, N)
         if self.hidden:
@@ -173,22 +108,55 @@ class _Group:
             return torch.addmm(self.bl[0], self.wl[0], h[0]).unsqueeze(0)
         return torch.baddbmm(self.bl, self.wl, h)
 
+    def scores(self, x: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """``(reliability (R, N), uncertainty (U, N))`` of the group's pairs, reliability first."""
+        d = self.diff(x)
+        r = u = None
+        if self.n_rel:
+            # softsign(mean_k |d|) = s / (k + s) with s = sum_k |d|; overflow (NaN) -> 0
+            s = (d[: self.n_rel] if self.unc_taps else d).abs_().sum(1)
+            r = torch.nan_to_num_(s.div_(s + self.out), nan=0.0)
+            for i, lo, hi, std in self.factors:
+                r[i].mul_(std.factor(x[:, lo:hi] / std.std()))  # x is centred already
+        if self.unc_taps:
+            big = torch.finfo(d.dtype).max
+            u = torch.nan_to_num_((d[self.n_rel :] if self.n_rel else d).square_().mean(1), nan=big, posinf=big)
+        return r, u
 
-def _pairs_of(reliability: Mapping[str, nn.Module], rnd: Mapping[str, nn.Module]) -> list[_Pair] | None:
-    pairs: list[_Pair] = []
-    for kind, ests, names in (("reliability", reliability, ("reference", "evaluator")), ("rnd", rnd, ("target", "predictor"))):
-        for tap, est in ests.items():
-            la, lb = mlp_layers(getattr(est, names[0])), mlp_layers(getattr(est, names[1]))
-            if la is None or lb is None or repr(la[1]) != repr(lb[1]) or len(la[0]) < 2:
-                return None
-            if [(m.in_features, m.out_features) for m in la[0]] != [(m.in_features, m.out_features) for m in lb[0]]:
-                return None
-            pairs.append(_Pair(kind, tap, la[0], lb[0], la[1]))
-    return pairs
+
+def _group_terms(pairs: list[Pair], taps: list[str], xs: Mapping[str, torch.Tensor], n: int, centres: Mapping[str, torch.Tensor]) -> Terms:
+    """Differentiable loss terms of one group's pairs on ``N`` rows, the first ``n`` trained."""
+    offsets, total = _offsets(taps, {t: xs[t].shape[1] for t in taps})
+    x = xs[taps[0]] if len(taps) == 1 else torch.cat([xs[t] for t in taps], 1)
+    act = pairs[0].act
+    p, n_rel = len(pairs), sum(pr.kind == RELIABILITY for pr in pairs)
+    with torch.no_grad():
+        frozen = run(pack(pairs, "frozen", offsets, total, centres), x.t(), softsign_ if isinstance(act, nn.Softsign) else act, p)
+    trained = run(pack(pairs, "trained", offsets, total, centres), x.t(), F.softsign if isinstance(act, nn.Softsign) else act, p)
+    d = frozen - trained  # (P, out, N): reference - evaluator, as the unfused loss
+    out: Terms = {}
+    if n_rel:
+        dist = one_sided_abs(d[:n_rel]).mean(1)
+        rel = dist / (1.0 + dist)  # (R, N)
+        for i, pr in enumerate(pairs[:n_rel]):
+            row = rel[i]
+            if pr.has_factor:
+                lo, hi = offsets[pr.tap]
+                std = pr.standardizer
+                row = row * std.factor(x[:, lo:hi] / std.std())
+            improve, forget = -row[:n].mean(), row[n:].mean()
+            reg = pr.est.regularizer()
+            loss = improve + pr.est.config["forget_weight"] * forget + reg
+            out[(RELIABILITY, pr.tap)] = {"loss": loss, "improve": improve, "forget": forget, "regularizer": reg}
+    if p > n_rel:
+        mse = d[n_rel:, :, :n].square().mean((1, 2))
+        for i, pr in enumerate(pairs[n_rel:]):
+            out[(RND, pr.tap)] = {"loss": mse[i]}
+    return out
 
 
-class FusedScorer:
-    """Scores every tap of a monitor's estimators from stacked weights.
+class PackedEstimators:
+    """Every estimator pair of a monitor as block-structured networks: scores and the differentiable loss.
 
     :param reliability: tap name -> :class:`ReliabilityEstimator` (the monitor's ``.reliability``).
     :param rnd: tap name -> :class:`RNDEstimator` (the monitor's ``.rnd``); either may be empty, not both.
@@ -201,52 +169,37 @@ class FusedScorer:
         rnd: Mapping[str, RNDEstimator],
         stack_rows: int = 512,
     ) -> None:
+        if not (reliability or rnd):
+            raise ValueError("PackedEstimators needs at least one estimator")
         self.reliability, self.rnd = reliability, rnd
         self.stack_rows = int(stack_rows)
-        if not (reliability or rnd):
-            raise ValueError("FusedScorer needs at least one estimator")
-        self.taps = list(reliability or rnd)
-        self._modules = [*reliability.values(), *rnd.values()]
-        self._tensors = [t for m in self._modules for t in (*m.parameters(), *m.buffers())]
+        self._modules: list[nn.Module] = []
         self._key: tuple[Any, ...] | None = None
-        self._groups: dict[bool, list[_Group]] = {}
-        self._pairs: list[_Pair] | None = None
+        self._groups: dict[bool, list[_ScoreGroup]] = {}
+        self._pairs: list[Pair] | None = None
         self._untrained = True
         self.refreshes = 0
-
-    def _version(self) -> tuple[Any, ...]:
-        return tuple([t._version for t in self._tensors] + [t.data_ptr() for t in self._tensors])
 
     def _sync(self) -> None:
         modules = [*self.reliability.values(), *self.rnd.values()]
         if len(modules) != len(self._modules) or any(m is not o for m, o in zip(modules, self._modules)):
             self.taps, self._modules, self._key = list(self.reliability or self.rnd), modules, None
             self._tensors = [t for m in modules for t in (*m.parameters(), *m.buffers())]
-        key = self._version()
+        key = (*map(_version, self._tensors), *map(torch.Tensor.data_ptr, self._tensors))
         if key == self._key:
             return
         self._groups = {}
-        self._pairs = _pairs_of(self.reliability, self.rnd)
+        self._pairs = pairs_of(self.reliability, self.rnd)
         self._untrained = any(int(e.updates_) == 0 for e in self.reliability.values())
         est0 = self._modules[0]
         self._dtype, self._device = est0.dtype, est0.device
         self._sizes = {t: e.in_features for t, e in (self.reliability or self.rnd).items()}
+        self._centres = {t: s.mean.detach().clone() for t, e in self.reliability.items() if (s := standardizer_of(e)) is not None}
         self._key = key
         self.refreshes += 1
 
-    def _build(self, stacked: bool, widths: Mapping[str, int]) -> list[_Group]:
-        assert self._pairs is not None
-        by_arch: dict[tuple[Any, ...], list[_Pair]] = {}
-        for pr in self._pairs:
-            by_arch.setdefault(pr.arch if stacked else (pr.tap, *pr.arch), []).append(pr)
-        groups = []
-        for prs in by_arch.values():
-            prs.sort(key=lambda q: q.kind != "reliability")  # stable: reliability first, taps in order
-            taps = [t for t in self.taps if any(q.tap == t for q in prs)]
-            groups.append(_Group(prs, taps, widths))
-        return groups
-
-    def _inputs(self, features: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    def _inputs(self, features: Mapping[str, torch.Tensor], centres: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Validated ``(N, width)`` features per tap, centred where the tap has a standardisation."""
         dtype, device = self._dtype, self._device
         out = {}
         for t in self.taps:
@@ -256,7 +209,8 @@ class FusedScorer:
             size = self._sizes[t]
             if not (x.dim() == 2 and x.shape[1] == size and x.dtype == dtype and x.device == device):
                 x = as_batch(x, features=size, dtype=dtype, device=device, name=t)
-            out[t] = x
+            c = centres.get(t)
+            out[t] = x if c is None else x - c
         return out
 
     @torch.no_grad()
@@ -265,23 +219,25 @@ class FusedScorer:
 
         :param features: tap name -> ``(batch, width)`` features (as captured by the taps).
         :return: ``(reliability, uncertainty)`` dicts, or ``None`` when the scorer declines
-            (an untrained reliability estimator or a network it cannot fuse).
+            (an untrained reliability estimator or a network it cannot pack).
         """
         self._sync()
         if self._untrained or self._pairs is None:
             return None
-        xs = self._inputs(features)
-        n = xs[self.taps[0]].shape[0]
+        raw = {t: features[t] for t in self.taps}
+        n = next(iter(raw.values())).shape[0]
         stacked = n <= self.stack_rows and len(self.taps) > 1
+        xs = self._inputs(raw, self._centres)
         if stacked:
             xcat = torch.cat(list(xs.values()), 1)
-            _check_finite(xcat, xs)
+            _check_finite(xcat, raw)
         else:
             for t, x in xs.items():
-                _check_finite(x, {t: x})
+                _check_finite(x, {t: raw[t]})
         groups = self._groups.get(stacked)
         if groups is None:
-            groups = self._groups[stacked] = self._build(stacked, {t: x.shape[1] for t, x in xs.items()})
+            widths = {t: x.shape[1] for t, x in xs.items()}
+            groups = self._groups[stacked] = [_ScoreGroup(p, t, widths, self._centres) for p, t in groups_of(self._pairs, self.taps, stacked)]
         rel: dict[str, torch.Tensor] = {}
         unc: dict[str, torch.Tensor] = {}
         whole: list[torch.Tensor | None] = [None, None]  # a (T, N) block holding every tap, if one does
@@ -301,6 +257,34 @@ class FusedScorer:
             rel, unc = {k: rel[k] for k in order if k in rel}, {k: unc[k] for k in order if k in unc}
         return rel, unc
 
+    def loss(self, features: Mapping[str, torch.Tensor], n: int) -> Terms | None:
+        """Every estimator's differentiable loss terms, from one frozen and one trained pass per group.
+
+        The terms are the unfused :meth:`ReliabilityEstimator.loss` (Eq. 15 + Eq. 16 + Eq. 18)
+        and :meth:`RNDEstimator.loss`, to float tolerance.
+
+        :param features: tap name -> ``(N, width)`` features; rows ``:n`` are trained states,
+            rows ``n:`` irrelevant ones (RND trains on the first ``n`` only).
+        :param n: how many leading rows are trained states.
+        :return: ``(kind, tap) -> {"loss", ...}``, reliability first, taps in order, or
+            ``None`` when a network cannot be packed.
+        """
+        self._sync()
+        if self._pairs is None:
+            return None
+        centres = {t: s.mean.detach() for t, e in self.reliability.items() if (s := standardizer_of(e)) is not None}
+        xs = self._inputs({t: features[t] for t in self.taps}, centres)
+        rows = next(iter(xs.values())).shape[0]
+        out: Terms = {}
+        for pairs, taps in groups_of(self._pairs, self.taps, rows <= self.stack_rows and len(self.taps) > 1):
+            out.update(_group_terms(pairs, taps, xs, n, centres))
+        order = [(k, t) for k, ests in ((RELIABILITY, self.reliability), (RND, self.rnd)) for t in ests]
+        return {k: out[k] for k in order}
+
+
+def _version(t: torch.Tensor) -> int:
+    return t._version
+
 
 def all_finite(x: torch.Tensor) -> bool:
     """Whether every value of ``x`` is finite, by one reduction.
@@ -317,35 +301,20 @@ def all_finite(x: torch.Tensor) -> bool:
 def _check_finite(x: torch.Tensor, parts: Mapping[str, torch.Tensor]) -> None:
     if not all_finite(x):
         for name, part in parts.items():  # raises the unfused path's precise error
+            part = part.flatten(1) if part.dim() > 2 else part
             as_batch(part, features=part.shape[1], dtype=part.dtype, device=part.device, name=name)
 
 
 def fused_update(est: ReliabilityEstimator, trained: Any, irrelevant: Any) -> dict[str, float]:
-    """:meth:`ReliabilityEstimator.update` with one pass per network over trained + irrelevant rows.
-
-    The same loss (Eq. 15 + Eq. 16 + Eq. 18), the same Adam step and ``updates_ += 1``;
-    the reference runs once under ``no_grad`` and the evaluator once on the
-    concatenated batch, instead of twice each.
+    """:meth:`ReliabilityEstimator.update` through the packed trainer (one estimator).
 
     :param est: the estimator to update.
     :param trained: states the policy was trained on.
     :param irrelevant: generated irrelevant states.
     :return: the loss terms as floats, as :meth:`ReliabilityEstimator.update`.
     """
-    t = est._check(trained, "trained")
-    i = est._check(irrelevant, "irrelevant")
-    x = torch.cat([t, i])
-    with torch.no_grad():
-        ref = est.reference(x)
-    rel = softsign_distance(ref, est.evaluator(x), train=True)
-    n = t.shape[0]
-    improve = -rel[:n].mean()
-    forget = rel[n:].mean()
-    reg = est.regularizer()
-    loss = improve + est.config["forget_weight"] * forget + reg
-    est.optimizer.zero_grad(set_to_none=True)
-    loss.backward()
-    est.optimizer.step()
-    est.updates_ += 1
-    terms = {"loss": loss, "improve": improve, "forget": forget, "regularizer": reg}
-    return {k: float(v.detach()) for k, v in terms.items()}
+    t, i = est._check(trained, "trained"), est._check(irrelevant, "irrelevant")
+    if hasattr(est, "observe"):
+        est.observe(t)
+    terms = PackedEstimators({"x": est}, {}).loss({"x": torch.cat([t, i])}, t.shape[0])
+    return train_step([(est, terms[(RELIABILITY, "x")] if terms is not None else est.loss(t, i))])[0]

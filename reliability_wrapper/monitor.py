@@ -16,8 +16,9 @@ from torch import nn
 
 from ._validation import ReliabilityInputError
 from .estimator import ReliabilityEstimator
-from .keys import BOTH, LOSS, RELIABILITY, RND, flat_key, term_key
-from .fused import FusedScorer, all_finite, fused_update
+from .keys import BOTH, RELIABILITY, RND, flat_key, term_key
+from ._pair import train_step
+from .fused import PackedEstimators, all_finite
 from .rnd import RNDEstimator
 from .samplers import as_sampler, draw
 from .types import SamplerLike
@@ -73,9 +74,10 @@ class ReliabilityMonitor(nn.Module):
     :param rnd_kwargs: keyword arguments of every :class:`RNDEstimator`.
     :param example: an observation batch used once to read the feature sizes; default two sampler draws.
     :param seed: seeds the estimators (``seed + i``) and the sampler's generator.
-    :param fused: score all estimators in stacked passes and train each reliability estimator
-        in one pass over trained + irrelevant rows (:mod:`~reliability_wrapper.fused`); the
-        unfused path is the reference implementation. A plain attribute: set it to switch.
+    :param fused: score and train all estimators as packed block-structured networks
+        (:mod:`~reliability_wrapper.fused`: a few large matrix products for every pair and
+        one backward pass); the unfused path is the reference implementation. A plain
+        attribute: set it to switch.
     """
 
     def __init__(
@@ -121,7 +123,7 @@ class ReliabilityMonitor(nn.Module):
                 self.rnd[name] = RNDEstimator(size, **{"seed": self.seed + 1000 + i, **rkw})
         self.to(feats[next(iter(feats))].device)
         self.fused = bool(fused)
-        self._scorer = FusedScorer(self.reliability, self.rnd)
+        self._scorer = PackedEstimators(self.reliability, self.rnd)
 
     # -- plumbing ----------------------------------------------------------------
     @contextlib.contextmanager
@@ -185,30 +187,57 @@ class ReliabilityMonitor(nn.Module):
         with torch.no_grad(), self._eval_mode():
             return {k: _flatten(v) for k, v in self._run(self._to_policy(obs))[1].items()}
 
-    def update(self, obs: torch.Tensor, irrelevant: torch.Tensor | None = None) -> dict[str, float]:
-        """One update of every estimator from a batch of trained observations.
-
-        Trained features come from ``obs``, irrelevant ones from as many sampler draws
-        (or ``irrelevant``) passed through the same policy, in one forward pass.
-
-        :return: ``{"<term>/reliability/<tap>": float, "loss/rnd/<tap>": float}`` (:mod:`reliability_wrapper.keys`).
-        """
+    def _training_features(self, obs: Any, irrelevant: Any) -> tuple[dict[str, torch.Tensor], int]:
+        """Tap features of ``[obs; irrelevant]`` in one policy pass, and ``len(obs)``."""
         obs = torch.as_tensor(obs) if not isinstance(obs, torch.Tensor) else obs
         if obs.dim() == 0 or obs.shape[0] == 0:
             raise ReliabilityInputError(f"update needs a non-empty batch of observations, got shape {tuple(obs.shape)}")
         if irrelevant is None:
             irrelevant = draw(self.sampler, obs.shape[0], self.generator)
         irrelevant = irrelevant.to(device=obs.device, dtype=obs.dtype) if obs.is_floating_point() else irrelevant
-        n = obs.shape[0]
-        feats = self.features(torch.cat([obs, irrelevant]))
-        logs: dict[str, float] = {}
-        for name, est in self.reliability.items():
-            f = feats[name]
-            for term, value in (fused_update(est, f[:n], f[n:]) if self.fused else est.update(f[:n], f[n:])).items():
-                logs[term_key(term, RELIABILITY, name)] = value
-        for name, est in self.rnd.items():
-            logs[term_key(LOSS, RND, name)] = est.update(feats[name][:n])["loss"]
-        return logs
+        return self.features(torch.cat([obs, irrelevant])), obs.shape[0]
+
+    def _terms(self, feats: Mapping[str, torch.Tensor], n: int) -> list[tuple[Any, str, str, dict[str, torch.Tensor]]]:
+        """``(estimator, kind, tap, differentiable terms)`` of every estimator, packed when ``fused``."""
+        packed = self._scorer.loss(feats, n) if self.fused else None
+        out = []
+        for kind, ests in ((RELIABILITY, self.reliability), (RND, self.rnd)):
+            for tap, est in ests.items():
+                f = feats[tap]
+                if packed is not None:
+                    terms = packed[(kind, tap)]
+                else:
+                    terms = est.loss(f[:n], f[n:]) if kind == RELIABILITY else est.loss(f[:n])
+                out.append((est, kind, tap, terms))
+        return out
+
+    def loss(self, obs: torch.Tensor, irrelevant: torch.Tensor | None = None) -> dict[tuple[str, str, str], torch.Tensor]:
+        """Every estimator's loss terms on one batch, differentiable in the estimators only.
+
+        :param obs: trained observations; irrelevant ones as in :meth:`update`.
+        :return: ``{(term, kind, tap): tensor}`` (:func:`~reliability_wrapper.keys.term_key`
+            joins a key with ``"/"``); ``("loss", kind, tap)`` is what each estimator minimises.
+        """
+        feats, n = self._training_features(obs, irrelevant)
+        return {(term, kind, tap): v for _, kind, tap, terms in self._terms(feats, n) for term, v in terms.items()}
+
+    def update(self, obs: torch.Tensor, irrelevant: torch.Tensor | None = None) -> dict[str, float]:
+        """One update of every estimator from a batch of trained observations.
+
+        Trained features come from ``obs``, irrelevant ones from as many sampler draws
+        (or ``irrelevant``) passed through the same policy, in one forward pass; every
+        estimator then takes one optimiser step on its :meth:`loss`, all from one backward
+        pass (:func:`~reliability_wrapper._pair.train_step`).
+
+        :return: ``{"<term>/reliability/<tap>": float, "loss/rnd/<tap>": float}`` (:mod:`reliability_wrapper.keys`).
+        """
+        feats, n = self._training_features(obs, irrelevant)
+        for tap, est in self.reliability.items():
+            if hasattr(est, "observe"):  # running input statistics of the trained states
+                est.observe(feats[tap][:n])
+        steps = self._terms(feats, n)
+        values = train_step([(est, terms) for est, _, _, terms in steps])
+        return {term_key(term, kind, tap): v for (_, kind, tap, _), vals in zip(steps, values) for term, v in vals.items()}
 
     def config_dict(self) -> dict[str, Any]:
         """What a checkpoint manifest records about this monitor."""

@@ -10,7 +10,7 @@ from torch import nn
 
 from reliability_wrapper import BoxSampler, ReliabilityEstimator, ReliabilityInputError, ReliabilityMonitor, input_of
 from reliability_wrapper.checkpoint import load_checkpoint, save_checkpoint
-from reliability_wrapper.fused import FusedScorer, all_finite, fused_update, mlp_layers
+from reliability_wrapper.fused import PackedEstimators, all_finite, fused_update, mlp_layers
 
 
 def q_net(seed: int = 0) -> nn.Sequential:
@@ -72,8 +72,8 @@ def test_stacked_and_per_tap_groups_agree() -> None:
     m = monitor(hidden=(16,), out_features=4)
     m.update(torch.randn(64, 20) * 0.3)
     feats = m.features(torch.randn(10, 20))
-    a = FusedScorer(m.reliability, m.rnd, stack_rows=1000)(feats)
-    b = FusedScorer(m.reliability, m.rnd, stack_rows=0)(feats)
+    a = PackedEstimators(m.reliability, m.rnd, stack_rows=1000)(feats)
+    b = PackedEstimators(m.reliability, m.rnd, stack_rows=0)(feats)
     assert a is not None and b is not None
     for x, y in zip(a, b):
         for k in x:

@@ -37,7 +37,7 @@ except ImportError as exc:  # pragma: no cover - exercised only without TorchRL
         "reliability_wrapper.integrations.torchrl needs torchrl and tensordict: pip install 'reliability-wrapper[torchrl]'"
     ) from exc
 
-from ..keys import BOTH, LOSS, RELIABILITY, RND, nested_key
+from ..keys import BOTH, LOSS, RELIABILITY, RND, flat_key, nested_key, term_key
 from ..monitor import ReliabilityMonitor
 from ..types import NestedKey, SamplerLike
 from ..switch import Criterion, by_reliability, choose
@@ -169,11 +169,11 @@ class ReliabilityModule(TensorDictModuleBase):
 class ReliabilityLoss(LossModule):
     """Train a monitor's estimators (reliability and RND) from replay samples; the policy is untouched.
 
-    ``forward`` returns differentiable ``("loss", "reliability", <tap>)`` and ``("loss", "rnd", <tap>)`` that
-    depend on the estimators' parameters only (the policy's features are computed without
-    grad); :meth:`update` takes one step with each estimator's own optimiser, the same step
-    as :meth:`ReliabilityMonitor.update`. Irrelevant states come from the monitor's sampler
-    and generator.
+    ``forward`` returns the differentiable terms of :meth:`ReliabilityMonitor.loss`
+    (``("loss", "reliability", <tap>)``, ``("loss", "rnd", <tap>)``, ...), which depend on the
+    estimators' parameters only (the policy's features are computed without grad);
+    :meth:`update` is :meth:`ReliabilityMonitor.update`, the one training step of every
+    path. Irrelevant states come from the monitor's sampler and generator.
 
     :param scored: the :class:`ReliabilityModule` (or its monitor) to train; the monitor is registered
         as a submodule, so ``parameters()`` are the estimators'.
@@ -199,38 +199,28 @@ class ReliabilityLoss(LossModule):
         return obs.reshape(-1, *obs.shape[tensordict.batch_dims:])
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Loss terms of one replay batch; also ``("reliability", <tap>)``, the batch's mean (detached).
+        """Loss terms of one replay batch (:meth:`ReliabilityMonitor.loss`, packed when the monitor is fused).
+
+        Also ``("reliability", <tap>)``, the batch's mean reliability (detached).
 
         :param tensordict: a replay sample with ``observation_key``.
-        :return: a TensorDict of scalars.
+        :return: a TensorDict of scalars under ``(term, kind, tap)``.
         """
-        monitor = self.monitor
-        obs = self._observations(tensordict)
-        irrelevant = monitor.sampler(obs.shape[0], monitor.generator).to(device=obs.device, dtype=obs.dtype)
-        feats = monitor.features(torch.cat([obs, irrelevant]))
-        n, out = obs.shape[0], {}
-        for name, est in monitor.reliability.items():
-            terms = est.loss(feats[name][:n], feats[name][n:])
-            out[(LOSS, RELIABILITY, name)] = terms["loss"]
-            out[nested_key(RELIABILITY, name)] = -terms["improve"].detach()
-        for name, est in monitor.rnd.items():
-            out[(LOSS, RND, name)] = est.loss(feats[name][:n])["loss"]
+        out: dict[Any, torch.Tensor] = dict(self.monitor.loss(self._observations(tensordict)))
+        for name in self.monitor.reliability:
+            out[nested_key(RELIABILITY, name)] = -out[("improve", RELIABILITY, name)].detach()
         return TensorDict(out, batch_size=[])
 
     def update(self, tensordict: TensorDictBase) -> dict[str, float]:
-        """One optimiser step of every estimator on a replay sample.
+        """One optimiser step of every estimator on a replay sample: :meth:`ReliabilityMonitor.update`.
 
-        :return: the loss terms (and trained-state reliabilities) as floats.
+        :return: the loss terms as floats, keyed ``"<term>/<kind>/<tap>"``, and
+            ``"reliability/<tap>"``, the batch's mean reliability before the step.
         """
-        losses = self(tensordict)
-        ests = [*self.monitor.reliability.values(), *self.monitor.rnd.values()]
-        for est in ests:
-            est.optimizer.zero_grad(set_to_none=True)
-        sum(losses[k] for k in self.out_keys).backward()
-        for est in ests:
-            est.optimizer.step()
-            est.updates_ += 1
-        return {"/".join(k): float(v.detach()) for k, v in losses.items(include_nested=True, leaves_only=True)}
+        logs = self.monitor.update(self._observations(tensordict))
+        for name in self.monitor.reliability:
+            logs[flat_key(RELIABILITY, name)] = -logs[term_key("improve", RELIABILITY, name)]
+        return logs
 
 
 class ReliabilitySwitchModule(TensorDictModuleBase):
