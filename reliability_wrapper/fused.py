@@ -213,7 +213,6 @@ class PackedEstimators:
             out[t] = x if c is None else x - c
         return out
 
-    @torch.no_grad()
     def __call__(self, features: Mapping[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]] | None:
         """Reliability and RND uncertainty per tap (plus ``"both"`` with several taps).
 
@@ -221,6 +220,9 @@ class PackedEstimators:
         :return: ``(reliability, uncertainty)`` dicts, or ``None`` when the scorer declines
             (an untrained reliability estimator or a network it cannot pack).
         """
+        if torch.is_grad_enabled():
+            with torch.no_grad():
+                return self(features)
         self._sync()
         if self._untrained or self._pairs is None:
             return None

@@ -22,7 +22,7 @@ from .fused import PackedEstimators, all_finite
 from .rnd import RNDEstimator
 from .samplers import as_sampler, draw
 from .types import SamplerLike
-from .taps import TapSet, TapSpec, input_of
+from .taps import TapModifiedError, TapSet, TapSpec, input_of
 
 
 
@@ -105,6 +105,7 @@ class ReliabilityMonitor(nn.Module):
         self.sampler = as_sampler(sampler)
         self.seed = int(seed)
         self.generator = torch.Generator().manual_seed(self.seed)
+        object.__setattr__(self, "_first_param", next(policy.parameters(), None))
         self.taps = TapSet(taps if taps is not None else {"input": input_of(policy)}).attach()
         try:
             probe = example if example is not None else draw(self.sampler, 2, torch.Generator().manual_seed(self.seed))
@@ -137,30 +138,38 @@ class ReliabilityMonitor(nn.Module):
                 m.training = mode
 
     def _to_policy(self, obs: torch.Tensor) -> torch.Tensor:
-        p = next(self.policy.parameters(), None)
-        return obs.to(p.device) if p is not None and isinstance(obs, torch.Tensor) else obs
+        p = self._first_param  # the Parameter object stays when the policy moves; its device follows
+        return obs.to(p.device) if p is not None and isinstance(obs, torch.Tensor) and obs.device != p.device else obs
 
     def _run(self, obs: Any) -> tuple[Any, dict[str, torch.Tensor]]:
         if isinstance(obs, torch.Tensor) and obs.is_floating_point() and not all_finite(obs):
             raise ReliabilityInputError("observations contain NaN or inf; scores are undefined there")
-        with self.taps.capture() as feats:
-            out = self._forward(obs)
+        try:
+            with self.taps.capture() as feats:
+                out = self._forward(obs)
+        except TapModifiedError:  # the policy changes a tapped tensor in place: the tap copies now
+            with self.taps.capture() as feats:
+                out = self._forward(obs)
         return out, feats
 
-    @contextlib.contextmanager
-    def capture(self) -> Iterator[dict[str, torch.Tensor]]:
-        """Arm the taps around a forward pass run elsewhere (e.g. ``model.predict``)."""
-        with self.taps.capture() as feats:
-            yield feats
+    def capture(self) -> Any:
+        """Arm the taps around a forward pass run elsewhere (e.g. ``model.predict``): a context
+        manager yielding ``{tap: features}``, filled when the block ends (:meth:`TapSet.capture`)."""
+        return self.taps.capture()
 
     def detach(self) -> None:
         """Remove every hook from the policy."""
         self.taps.detach()
 
     # -- scoring -----------------------------------------------------------------
-    @torch.no_grad()
     def score_features(self, features: Mapping[str, torch.Tensor]) -> MonitorOutput:
         """Scores of captured features (see :meth:`capture`); ``output`` is ``None``."""
+        if not torch.is_grad_enabled():
+            return self._score_features(features)
+        with torch.no_grad():
+            return self._score_features(features)
+
+    def _score_features(self, features: Mapping[str, torch.Tensor]) -> MonitorOutput:
         if self.fused:
             scores = self._scorer(features)
             if scores is not None:  # None: untrained (exact 0 needs the unfused path) or not fusable
@@ -177,7 +186,7 @@ class ReliabilityMonitor(nn.Module):
         """
         with torch.no_grad():
             out, feats = self._run(self._to_policy(torch.as_tensor(obs) if not isinstance(obs, torch.Tensor) else obs))
-        scores = self.score_features(feats)
+            scores = self._score_features(feats)
         scores.output = out
         return scores
 

@@ -7,7 +7,6 @@ own training passes and target-network passes run through it untouched.
 
 from __future__ import annotations
 
-import contextlib
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -21,6 +20,10 @@ Point = Literal["input", "output"]
 
 class TapError(RuntimeError):
     """A tap that captured nothing, captured twice, or captured something other than a tensor."""
+
+
+class TapModifiedError(TapError):
+    """The policy changed a captured tensor in place after the tap read it (the tap copies from now on)."""
 
 
 @dataclass(frozen=True)
@@ -70,6 +73,11 @@ class Tap:
         self._armed = False
         self._value: torch.Tensor | None = None
         self._fired = 0
+        #: copy what is read: ``None`` until the first capture tells (it copies and watches
+        #: whether the policy then changes the tensor in place), then ``True`` or ``False``
+        self.copy: bool | None = None
+        self._watch: torch.Tensor | None = None
+        self._version = 0
 
     @property
     def attached(self) -> bool:
@@ -108,15 +116,29 @@ class Tap:
             )
         self._fired += 1
         self.captures += 1
-        # Clone: a later in-place op of the policy (ReLU(inplace=True)) must not alter it.
-        self._value = value.detach().clone()
+        if value.requires_grad:
+            value = value.detach()
+        if self.copy is False and not value.is_inference():
+            # No copy: the version counter tells at the end of the capture whether a later
+            # in-place op of the policy (ReLU(inplace=True)) changed what was read.
+            self._value, self._watch, self._version = value, value, value._version
+        else:
+            self._value = value.clone()
+            if self.copy is None and not value.is_inference():
+                self._watch, self._version = value, value._version
 
     def _arm(self) -> None:
-        self._armed, self._value, self._fired = True, None, 0
+        self._armed, self._value, self._fired, self._watch = True, None, 0, None
 
     def _disarm(self) -> torch.Tensor | None:
         self._armed = False
-        value, self._value = self._value, None
+        value, watch, self._value, self._watch = self._value, self._watch, None, None
+        if watch is not None:
+            changed = watch._version != self._version
+            if self.copy is None:
+                self.copy = changed  # the first capture was a copy either way
+            elif changed:
+                self.copy, value = True, None  # what was read is lost: the capture fails
         return value
 
 
@@ -164,35 +186,57 @@ class TapSet:
     def __exit__(self, *exc: object) -> None:
         self.detach()
 
-    @contextlib.contextmanager
-    def capture(self) -> Iterator[dict[str, torch.Tensor]]:
+    def capture(self) -> _Capture:
         """Arm every tap for one forward pass; the dict is filled when the block ends.
 
+        :return: a context manager yielding the dict (tap name -> captured tensor).
         :raises TapError: if a tap did not fire, or fired more than once, inside the block.
         """
-        if not self.attached:
+        return _Capture(self)
+
+
+class _Capture:
+    """The context manager of :meth:`TapSet.capture` (a class: cheaper than a generator at batch 1)."""
+
+    __slots__ = ("out", "taps")
+
+    def __init__(self, taps: TapSet) -> None:
+        self.taps = taps
+        self.out: dict[str, torch.Tensor] = {}
+
+    def __enter__(self) -> dict[str, torch.Tensor]:
+        ts = self.taps
+        if not ts.attached:
             raise TapError("taps are not attached; call attach() or use the TapSet as a context manager")
-        if self._capturing:
+        if ts._capturing:
             raise TapError("a capture is already open on these taps; captures do not nest")
-        out: dict[str, torch.Tensor] = {}
-        self._capturing = True
-        for tap in self.taps.values():
+        ts._capturing = True
+        for tap in ts.taps.values():
             tap._arm()
-        ok = False
-        try:
-            yield out
-            ok = True
-        finally:
-            fired = {name: tap._fired for name, tap in self.taps.items()}
-            values = {name: tap._disarm() for name, tap in self.taps.items()}
-            self._capturing = False
-        if ok:
-            for name, n in fired.items():
-                if n == 0:
-                    raise TapError(
-                        f"tap {name!r} did not fire: is {type(self.taps[name].spec.module).__name__} "
-                        "called by the forward pass inside the capture block?"
-                    )
-                if n > 1:
-                    raise TapError(f"tap {name!r} fired {n} times in one capture; capture one forward pass at a time")
-            out.update({k: v for k, v in values.items() if v is not None})
+        return self.out
+
+    def __exit__(self, exc_type: Any, *exc: object) -> None:
+        ts = self.taps
+        ts._capturing = False
+        taps = ts.taps.values()
+        fired = [tap._fired for tap in taps]
+        if exc_type is not None:
+            for tap in taps:
+                tap._armed, tap._value, tap._watch = False, None, None
+            return
+        values = [tap._disarm() for tap in taps]
+        for tap, n, value in zip(taps, fired, values):
+            if n == 1 and value is None:
+                raise TapModifiedError(
+                    f"tap {tap.name!r}: the policy changed the tensor read at the {tap.spec.point} of "
+                    f"{type(tap.spec.module).__name__} in place after the tap read it; the tap copies it "
+                    "from now on: run the forward pass again"
+                )
+            if n == 0:
+                raise TapError(
+                    f"tap {tap.name!r} did not fire: is {type(tap.spec.module).__name__} "
+                    "called by the forward pass inside the capture block?"
+                )
+            if n > 1:
+                raise TapError(f"tap {tap.name!r} fired {n} times in one capture; capture one forward pass at a time")
+        self.out.update(zip(ts.taps, values))
