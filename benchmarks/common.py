@@ -323,17 +323,25 @@ def cli(cls: type[C], argv: Sequence[str] | None = None, description: str | None
     return tyro.cli(cls, args=args, default=default, description=description)
 
 
-def run_jobs(fn: Callable[..., R], jobs: Sequence[tuple], workers: int = 1) -> list[R]:
-    """Run independent jobs ``fn(*job)`` serially (``workers=1``) or in worker processes; results in job order.
+def run_jobs(fn: Callable[..., R], jobs: Sequence[tuple], workers: int = 1, ray_address: str | None = None) -> list[R]:
+    """Run independent jobs ``fn(*job)`` serially, in worker processes, or as Ray tasks; results in job order.
 
-    Each worker is a fresh process (``spawn``) with one torch thread, so a job's result
-    depends only on its arguments: the same seeds give the same numbers serially or in parallel.
+    Each worker is a fresh process (``spawn``, or a Ray worker) with one torch thread, so a
+    job's result depends only on its arguments: the same seeds give the same numbers
+    serially, in parallel or on a cluster. Jobs must not log to MLflow themselves: the
+    caller logs their results, so every run lands in the caller's store.
 
     :param fn: a module-level function (picklable).
     :param jobs: one argument tuple per job.
-    :param workers: processes to use; ``0`` means the machine's cores.
+    :param workers: processes to use; ``0`` means the machine's cores (ignored with Ray).
+    :param ray_address: run the jobs as Ray tasks (one CPU each) on the cluster at this
+        address (``"127.0.0.1:6379"``, ``"auto"``, ``"ray://host:10001"``); needs the ``ray``
+        extra. The cluster's workers must be able to import this repository (its root and
+        ``benchmarks/`` are put on their ``PYTHONPATH``).
     :return: ``[fn(*job) for job in jobs]``.
     """
+    if ray_address:
+        return _ray_jobs(fn, jobs, ray_address)
     workers = (os.cpu_count() or 1) if workers == 0 else workers
     if workers < 1:
         raise ValueError(f"workers must be >= 0, got {workers}")
@@ -349,3 +357,21 @@ def run_jobs(fn: Callable[..., R], jobs: Sequence[tuple], workers: int = 1) -> l
 
 def _one_thread() -> None:
     torch.set_num_threads(1)
+
+
+def _one_thread_call(fn: Callable[..., R], *args: Any) -> R:
+    _one_thread()
+    return fn(*args)
+
+
+def _ray_jobs(fn: Callable[..., R], jobs: Sequence[tuple], address: str) -> list[R]:
+    try:
+        import ray
+    except ImportError as exc:
+        raise SystemExit("--ray needs Ray: pip install 'reliability-wrapper[ray]'") from exc
+    if not ray.is_initialized():
+        here = os.path.dirname(os.path.abspath(__file__))
+        path = os.pathsep.join([os.path.dirname(here), here, os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+        ray.init(address=address, runtime_env={"env_vars": {"PYTHONPATH": path}}, log_to_driver=False)
+    task = ray.remote(num_cpus=1)(_one_thread_call)
+    return ray.get([task.remote(fn, *job) for job in jobs])

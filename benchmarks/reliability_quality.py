@@ -2,6 +2,8 @@
 
     python benchmarks/reliability_quality.py          # 3 seeds, the whole study (about 10 minutes on 2 cores)
     python benchmarks/reliability_quality.py --quick  # tiny budgets, 2 seeds, 2 settings (under 1 minute)
+    python benchmarks/reliability_quality.py --workers 2           # independent jobs on 2 processes
+    python benchmarks/reliability_quality.py --ray 127.0.0.1:6379  # ... or as tasks on a Ray cluster
 
 Harness. Each DQN (per seed: the full ring and one quadrant model, Eq. 19) is trained
 once with ``common.train_sb3`` and cached (``--cache``) with its replay
@@ -39,7 +41,7 @@ from reliability_wrapper.integrations.mlflow import DEFAULT_TRACKING_URI, RunLog
 from reliability_wrapper.metrics import auroc
 from reliability_wrapper.pointmass import inside_arena, on_ring, outside_arena
 
-from common import AgentConfig, cli, train_sb3
+from common import AgentConfig, cli, run_jobs, train_sb3
 
 TAPS = ("input", "features", "both")
 KINDS = ("reliability", "rnd")
@@ -123,6 +125,10 @@ class Config(AgentConfig):
     """folder for summary.json and tables.md"""
     quick: bool = False
     """tiny budgets, 2 seeds, 2 settings (under a minute)"""
+    workers: int = 0
+    """processes for the independent jobs (DQNs, then every setting on every model); 0: the machine's cores"""
+    ray: str | None = None
+    """run the jobs as tasks on the Ray cluster at this address instead (every node must read ``cache``)"""
 
     def quick_budget(self) -> Config:
         """Tiny budgets for ``--quick`` (a smoke run of every phase, numbers meaningless)."""
@@ -171,8 +177,24 @@ def load_or_train(cfg: Config, seed: int, quadrant: int | None) -> Agent:
         agent.model.save(root / f"{key}.zip")
         np.save(root / f"{key}.tmp.npy", obs)
         (root / f"{key}.tmp.npy").rename(root / f"{key}.npy")  # the .npy marks a complete entry
-    model = DQN.load(root / f"{key}.zip", device="cpu")
-    return Agent(model, np.load(root / f"{key}.npy"), key)
+    if (root, key) not in _LOADED:
+        _LOADED[(root, key)] = Agent(DQN.load(root / f"{key}.zip", device="cpu"), np.load(root / f"{key}.npy"), key)
+    return _LOADED[(root, key)]
+
+
+_LOADED: dict[tuple[Path, str], Agent] = {}
+"""Agents loaded by this process (a worker runs many jobs on the same few models)."""
+
+
+def train_agent(cfg: Config, seed: int, quadrant: int | None) -> str:
+    """Job: train (or find) one DQN in the cache; its cache key."""
+    return load_or_train(cfg, seed, quadrant).name
+
+
+def setting_job(cfg: Config, name: str, kind: str, seed: int) -> dict[str, Any]:
+    """Job: one setting trained and scored on one cached model (``kind`` ``"full"`` or ``"quadrant"``)."""
+    agent = load_or_train(cfg, seed, None if kind == "full" else quadrant_of(seed))
+    return train_and_score(cfg, agent, STUDY[name], seed if kind == "full" else 100 + seed)
 
 
 def ring_success(agent: Agent, quadrant: int | None, n: int = 64) -> float:
@@ -322,10 +344,12 @@ def transfer_metrics(a: dict[str, Any], b: dict[str, Any], accept: float, pair: 
     return m
 
 
-def run_setting(cfg: Config, setting: Setting, agents: dict[tuple[str, int], Agent]) -> dict[int, dict[str, float]]:
-    """Per seed: ranking metrics of the full model, and its threshold transferred to the next seed and its quadrant model."""
-    full = {s: train_and_score(cfg, agents["full", s], setting, s) for s in range(cfg.seeds)}
-    quad = {s: train_and_score(cfg, agents["quadrant", s], setting, 100 + s) for s in range(cfg.seeds)}
+def run_setting(cfg: Config, setting: Setting, full: dict[int, dict[str, Any]], quad: dict[int, dict[str, Any]]) -> dict[int, dict[str, float]]:
+    """Per seed: ranking metrics of the full model, and its threshold transferred to the next seed and its quadrant model.
+
+    :param full: seed -> :func:`train_and_score` of the setting on that seed's full model.
+    :param quad: the same on its quadrant model.
+    """
     per_seed: dict[int, dict[str, float]] = {}
     for s in range(cfg.seeds):
         m = ranking_metrics(full[s])
@@ -429,15 +453,20 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     with logger.parent(params=dataclasses.asdict(cfg), tags={"benchmark": "reliability_quality"}):
-        agents = {("full", s): load_or_train(cfg, s, None) for s in range(cfg.seeds)}
-        agents.update({("quadrant", s): load_or_train(cfg, s, quadrant_of(s)) for s in range(cfg.seeds)})
+        models = [(kind, s) for kind in ("full", "quadrant") for s in range(cfg.seeds)]
+        run_jobs(train_agent, [(cfg, s, None if k == "full" else quadrant_of(s)) for k, s in models], cfg.workers, cfg.ray)
+        agents = {(k, s): load_or_train(cfg, s, None if k == "full" else quadrant_of(s)) for k, s in models}
+        jobs = [(cfg, name, k, s) for name in cfg.settings for k, s in models]
+        t0 = time.perf_counter()
+        results = dict(zip([job[1:] for job in jobs], run_jobs(setting_job, jobs, cfg.workers, cfg.ray)))
+        print(f"[{len(cfg.settings)} settings x {len(models)} models] {time.perf_counter() - t0:.0f} s", flush=True)
         per_setting: dict[str, dict[int, dict[str, float]]] = {}
         study: dict[str, dict[str, dict[str, float]]] = {}
         for name in cfg.settings:
-            t0 = time.perf_counter()
-            per_setting[name] = run_setting(cfg, STUDY[name], agents)
+            seeds = range(cfg.seeds)
+            per_setting[name] = run_setting(cfg, STUDY[name], {s: results[name, "full", s] for s in seeds},
+                                            {s: results[name, "quadrant", s] for s in seeds})
             study[name] = aggregate(per_setting[name])
-            print(f"[{name}] {time.perf_counter() - t0:.0f} s", flush=True)
             with logger.child(name, dataclasses.asdict(STUDY[name])):
                 logger.metrics({k: v["mean"] for k, v in study[name].items()})
                 logger.metrics({f"{k}/std": v["std"] for k, v in study[name].items()})

@@ -10,10 +10,10 @@ matrix products evaluate all of them (:mod:`~reliability_wrapper.fused` runs the
 - every later layer is one slice of a ``(networks, out, in)`` stack, one ``baddbmm``.
 
 Per pair the packed networks support what an estimator may add around its MLP: an affine
-input standardisation (a tap's features centred on the reliability estimator's running
-mean, its first-layer weights divided by the running standard deviation), layers with or
-without bias, any activation of :data:`~reliability_wrapper.networks.ACTIVATIONS`, and a
-final per-row factor (the far-state factor of a standardised estimator).
+input standardisation (the tap's features standardised by the reliability estimator's
+running mean and standard deviation), layers with or without bias, any activation of
+:data:`~reliability_wrapper.networks.ACTIVATIONS`, and a final per-row factor (the
+far-state factor of a standardised estimator).
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ from .networks import ACTIVATIONS
 
 _ACTS = tuple(ACTIVATIONS.values())
 Layers = list[tuple[torch.Tensor, torch.Tensor]]
+Stats = tuple[torch.Tensor, torch.Tensor]
 
 
 def mlp_layers(net: nn.Module) -> tuple[list[nn.Linear], nn.Module] | None:
@@ -114,20 +115,19 @@ def _bias(layer: nn.Linear) -> torch.Tensor:
     return layer.bias if layer.bias is not None else layer.weight.new_zeros(layer.out_features)
 
 
-def pack(
-    pairs: Sequence[Pair],
-    side: str,
-    offsets: Mapping[str, tuple[int, int]],
-    total: int,
-    centres: Mapping[str, torch.Tensor],
-) -> Layers:
+def pack(pairs: Sequence[Pair], side: str, offsets: Mapping[str, tuple[int, int]], total: int, stats: Mapping[str, Stats]) -> Layers:
     """Packed ``(weight, bias)`` per layer of the networks of ``pairs`` (differentiable under grad).
+
+    The group reads every tap standardised where the tap's reliability estimator has a
+    running standardisation (``z = (x - mean) / std``, what its networks read, so their
+    weights are packed as they are); any other network on such a tap reads ``x`` itself,
+    so its first layer is refolded: ``W x + b = (W std) z + (b + W mean)``.
 
     :param pairs: the group's pairs.
     :param side: ``"frozen"``, ``"trained"`` or ``"both"`` (frozen and trained interleaved per pair).
     :param offsets: tap -> its ``(lo, hi)`` columns of the group's input.
     :param total: the group's input width.
-    :param centres: tap -> the vector its features are centred on before the group runs.
+    :param stats: tap -> ``(mean, std)`` of its standardisation, for the standardised taps.
     :return: layer 0 ``(rows, total)`` and ``(rows, 1)``; later layers ``(networks, out, in)``
         and ``(networks, out, 1)``.
     """
@@ -135,11 +135,9 @@ def pack(
     first_w, first_b = [], []
     for pr, net in nets:
         w, b = net[0].weight, _bias(net[0])
-        std, centre = pr.standardizer, centres.get(pr.tap)
-        if std is not None:  # reads (x - mean) / std: divide the weights, the centring is done on the input
-            w = w / std.std()
-        elif centre is not None:  # reads x itself: W x + b = W (x - c) + (b + W c)
-            b = b + w @ centre
+        if pr.tap in stats and pr.standardizer is None:
+            mean, std = stats[pr.tap]
+            w, b = w * std, b + w @ mean
         lo, hi = offsets[pr.tap]
         first_w.append(F.pad(w, (lo, total - hi)) if (lo, hi) != (0, total) else w)
         first_b.append(b)
@@ -147,6 +145,28 @@ def pack(
     for k in range(1, len(nets[0][1])):
         layers.append((torch.stack([net[k].weight for _, net in nets]), torch.stack([_bias(net[k]) for _, net in nets]).unsqueeze(2)))
     return layers
+
+
+def distance(frozen: Layers, trained: Layers, pairs: int, p: torch.Tensor | float) -> torch.Tensor:
+    """``sum |theta_trained - theta_frozen|^p`` per pair, over the packed parameters of the first ``pairs`` pairs.
+
+    Packed weights are the networks' own (zero padding adds nothing), so this is Eq. 18's
+    sum for every reliability pair of a group at once.
+
+    :param frozen: :func:`pack` of the frozen side.
+    :param trained: :func:`pack` of the trained side, laid out alike.
+    :param pairs: how many leading pairs.
+    :param p: the power, one for all or ``(pairs, 1)``.
+    :return: ``(pairs,)``.
+    """
+    rows = frozen[0][0].shape[0] // frozen[1][0].shape[0]  # layer-0 rows per pair
+    parts = []
+    for k, ((wf, bf), (wt, bt)) in enumerate(zip(frozen, trained)):
+        for f, t in ((wf, wt), (bf, bt)):
+            f, t = (f[: pairs * rows], t[: pairs * rows]) if k == 0 else (f[:pairs], t[:pairs])
+            parts.append((t - f).reshape(pairs, -1))
+    d = torch.cat(parts, 1).abs()
+    return (d if isinstance(p, float) and p == 1.0 else d.pow(p)).sum(1)
 
 
 def softsign_(h: torch.Tensor) -> torch.Tensor:

@@ -39,7 +39,7 @@ class PairEstimator(nn.Module):
         first_parameter(trained, self.trained_name)
         self.in_features = in_features
         self.register_buffer("updates_", torch.zeros((), dtype=torch.int64))
-        self.optimizer = torch.optim.Adam(trained.parameters(), lr=lr)
+        self.optimizer = torch.optim.Adam(trained.parameters(), lr=lr, fused=True)  # one kernel per step
 
     @property
     def device(self) -> torch.device:

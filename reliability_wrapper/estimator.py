@@ -167,7 +167,8 @@ class ReliabilityEstimator(PairEstimator):
         if lam == 0:
             return total
         for pe, pr in zip(self.evaluator.parameters(), self.reference.parameters()):
-            total = total + (pe - pr).abs().pow(p).sum()
+            diff = (pe - pr).abs()
+            total = total + (diff if p == 1 else diff.pow(p)).sum()
         return lam / p * total
 
     def loss(self, trained: Any, irrelevant: Any) -> dict[str, torch.Tensor]:

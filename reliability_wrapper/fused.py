@@ -54,7 +54,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from ._packing import Pair, groups_of, mlp_layers, pack, pairs_of, run, softsign_, standardizer_of
+from ._packing import Pair, Stats, distance, groups_of, mlp_layers, pack, pairs_of, run, softsign_, standardizer_of
 from ._pair import train_step
 from ._validation import as_batch
 from .estimator import ReliabilityEstimator, one_sided_abs
@@ -76,13 +76,13 @@ def _offsets(taps: list[str], widths: Mapping[str, int]) -> tuple[dict[str, tupl
 class _ScoreGroup:
     """Pairs of one architecture, both networks of each in one pass; weights are detached copies."""
 
-    def __init__(self, pairs: list[Pair], taps: list[str], widths: Mapping[str, int], centres: Mapping[str, torch.Tensor]) -> None:
+    def __init__(self, pairs: list[Pair], taps: list[str], widths: Mapping[str, int], stats: Mapping[str, Stats]) -> None:
         self.pairs, self.taps = pairs, taps
         self.offsets, total = _offsets(taps, widths)
         act = pairs[0].act
         self.act = softsign_ if isinstance(act, nn.Softsign) else act
         with torch.no_grad():
-            layers = pack(pairs, "both", self.offsets, total, centres)
+            layers = pack(pairs, "both", self.offsets, total, stats)
             (self.w1, self.b1), self.hidden = layers[0], layers[1:-1]
             w, b = layers[-1]  # (2P, out, h): pair i's networks at 2i (frozen) and 2i + 1 (trained)
             self.wl, self.bl = torch.cat([-w[0::2], w[1::2]], 2), b[1::2] - b[0::2]
@@ -96,7 +96,7 @@ class _ScoreGroup:
         return [self.w1, self.b1, self.wl, self.bl, *[t for wb in self.hidden for t in wb]]
 
     def diff(self, x: torch.Tensor) -> torch.Tensor:
-        """``(P, out, N)`` differences ``trained(x) - frozen(x)`` of every pair, from ``(N, in_total)`` centred inputs."""
+        """``(P, out, N)`` differences ``trained(x) - frozen(x)`` of every pair, from ``(N, in_total)`` group inputs."""
         n, p = x.shape[0], len(self.pairs)
         h = self.act(torch.addmm(self.b1, self.w1, x.t()))  # (2P h1, N)
         if self.hidden:
@@ -117,37 +117,41 @@ class _ScoreGroup:
             s = (d[: self.n_rel] if self.unc_taps else d).abs_().sum(1)
             r = torch.nan_to_num_(s.div_(s + self.out), nan=0.0)
             for i, lo, hi, std in self.factors:
-                r[i].mul_(std.factor(x[:, lo:hi] / std.std()))  # x is centred already
+                r[i].mul_(std.factor(x[:, lo:hi]))  # the tap's columns are its z-scores
         if self.unc_taps:
             big = torch.finfo(d.dtype).max
             u = torch.nan_to_num_((d[self.n_rel :] if self.n_rel else d).square_().mean(1), nan=big, posinf=big)
         return r, u
 
 
-def _group_terms(pairs: list[Pair], taps: list[str], xs: Mapping[str, torch.Tensor], n: int, centres: Mapping[str, torch.Tensor]) -> Terms:
+def _group_terms(pairs: list[Pair], taps: list[str], xs: Mapping[str, torch.Tensor], n: int, stats: Mapping[str, Stats]) -> Terms:
     """Differentiable loss terms of one group's pairs on ``N`` rows, the first ``n`` trained."""
     offsets, total = _offsets(taps, {t: xs[t].shape[1] for t in taps})
-    x = xs[taps[0]] if len(taps) == 1 else torch.cat([xs[t] for t in taps], 1)
+    x_t = (xs[taps[0]] if len(taps) == 1 else torch.cat([xs[t] for t in taps], 1)).t()
     act = pairs[0].act
     p, n_rel = len(pairs), sum(pr.kind == RELIABILITY for pr in pairs)
     with torch.no_grad():
-        frozen = run(pack(pairs, "frozen", offsets, total, centres), x.t(), softsign_ if isinstance(act, nn.Softsign) else act, p)
-    trained = run(pack(pairs, "trained", offsets, total, centres), x.t(), F.softsign if isinstance(act, nn.Softsign) else act, p)
+        fr = pack(pairs, "frozen", offsets, total, stats)
+        frozen = run(fr, x_t, softsign_ if isinstance(act, nn.Softsign) else act, p)
+    tr = pack(pairs, "trained", offsets, total, stats)
+    trained = run(tr, x_t, F.softsign if isinstance(act, nn.Softsign) else act, p)
     d = frozen - trained  # (P, out, N): reference - evaluator, as the unfused loss
     out: Terms = {}
     if n_rel:
+        rel_pairs = pairs[:n_rel]
         dist = one_sided_abs(d[:n_rel]).mean(1)
         rel = dist / (1.0 + dist)  # (R, N)
-        for i, pr in enumerate(pairs[:n_rel]):
-            row = rel[i]
-            if pr.has_factor:
-                lo, hi = offsets[pr.tap]
-                std = pr.standardizer
-                row = row * std.factor(x[:, lo:hi] / std.std())
-            improve, forget = -row[:n].mean(), row[n:].mean()
-            reg = pr.est.regularizer()
-            loss = improve + pr.est.config["forget_weight"] * forget + reg
-            out[(RELIABILITY, pr.tap)] = {"loss": loss, "improve": improve, "forget": forget, "regularizer": reg}
+        if any(pr.has_factor for pr in rel_pairs):
+            ones = rel.new_ones(rel.shape[1])
+            rel = rel * torch.stack([pr.standardizer.factor(x_t[slice(*offsets[pr.tap])].t()) if pr.has_factor else ones for pr in rel_pairs])
+        improve, forget = -rel[:, :n].mean(1), rel[:, n:].mean(1)
+        cfg = [pr.est.config for pr in rel_pairs]
+        powers = {c["p"] for c in cfg}
+        power = powers.pop() if len(powers) == 1 else rel.new_tensor([c["p"] for c in cfg]).unsqueeze(1)
+        reg = rel.new_tensor([c["lam"] / c["p"] for c in cfg]) * distance(fr, tr, n_rel, power)
+        loss = improve + rel.new_tensor([c["forget_weight"] for c in cfg]) * forget + reg
+        for i, pr in enumerate(rel_pairs):
+            out[(RELIABILITY, pr.tap)] = {"loss": loss[i], "improve": improve[i], "forget": forget[i], "regularizer": reg[i]}
     if p > n_rel:
         mse = d[n_rel:, :, :n].square().mean((1, 2))
         for i, pr in enumerate(pairs[n_rel:]):
@@ -194,12 +198,17 @@ class PackedEstimators:
         est0 = self._modules[0]
         self._dtype, self._device = est0.dtype, est0.device
         self._sizes = {t: e.in_features for t, e in (self.reliability or self.rnd).items()}
-        self._centres = {t: s.mean.detach().clone() for t, e in self.reliability.items() if (s := standardizer_of(e)) is not None}
+        self._stats = self._standardisation()
         self._key = key
         self.refreshes += 1
 
-    def _inputs(self, features: Mapping[str, torch.Tensor], centres: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """Validated ``(N, width)`` features per tap, centred where the tap has a standardisation."""
+    def _standardisation(self) -> dict[str, Stats]:
+        """Tap -> ``(mean, std)`` of its reliability estimator's running standardisation, if it has one."""
+        with torch.no_grad():
+            return {t: (s.mean.detach().clone(), s.std().detach()) for t, e in self.reliability.items() if (s := standardizer_of(e)) is not None}
+
+    def _inputs(self, features: Mapping[str, torch.Tensor], stats: Mapping[str, Stats]) -> dict[str, torch.Tensor]:
+        """Validated ``(N, width)`` features per tap, standardised where the tap has a standardisation."""
         dtype, device = self._dtype, self._device
         out = {}
         for t in self.taps:
@@ -209,27 +218,31 @@ class PackedEstimators:
             size = self._sizes[t]
             if not (x.dim() == 2 and x.shape[1] == size and x.dtype == dtype and x.device == device):
                 x = as_batch(x, features=size, dtype=dtype, device=device, name=t)
-            c = centres.get(t)
-            out[t] = x if c is None else x - c
+            st = stats.get(t)
+            out[t] = x if st is None else (x - st[0]) / st[1]
         return out
 
-    def __call__(self, features: Mapping[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]] | None:
+    def __call__(
+        self, features: Mapping[str, torch.Tensor], gate: str | None = None
+    ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]] | None:
         """Reliability and RND uncertainty per tap (plus ``"both"`` with several taps).
 
         :param features: tap name -> ``(batch, width)`` features (as captured by the taps).
+        :param gate: a tap whose reliability estimator's far-state factor also multiplies
+            every other tap's reliability; ``None``: none.
         :return: ``(reliability, uncertainty)`` dicts, or ``None`` when the scorer declines
             (an untrained reliability estimator or a network it cannot pack).
         """
         if torch.is_grad_enabled():
             with torch.no_grad():
-                return self(features)
+                return self(features, gate)
         self._sync()
         if self._untrained or self._pairs is None:
             return None
         raw = {t: features[t] for t in self.taps}
         n = next(iter(raw.values())).shape[0]
         stacked = n <= self.stack_rows and len(self.taps) > 1
-        xs = self._inputs(raw, self._centres)
+        xs = self._inputs(raw, self._stats)
         if stacked:
             xcat = torch.cat(list(xs.values()), 1)
             _check_finite(xcat, raw)
@@ -239,7 +252,7 @@ class PackedEstimators:
         groups = self._groups.get(stacked)
         if groups is None:
             widths = {t: x.shape[1] for t, x in xs.items()}
-            groups = self._groups[stacked] = [_ScoreGroup(p, t, widths, self._centres) for p, t in groups_of(self._pairs, self.taps, stacked)]
+            groups = self._groups[stacked] = [_ScoreGroup(p, t, widths, self._stats) for p, t in groups_of(self._pairs, self.taps, stacked)]
         rel: dict[str, torch.Tensor] = {}
         unc: dict[str, torch.Tensor] = {}
         whole: list[torch.Tensor | None] = [None, None]  # a (T, N) block holding every tap, if one does
@@ -251,6 +264,12 @@ class PackedEstimators:
                     dest.update(zip(taps, block.unbind(0)))
                     if len(taps) == len(self.taps):
                         whole[i] = block
+        est = self.reliability[gate] if gate is not None and gate in self.reliability else None
+        if est is not None and getattr(est, "far_decay", None) is not None and gate in self._stats:
+            factor = standardizer_of(est).factor(xs[gate])  # xs[gate] holds its z-scores
+            for t in rel:
+                if t != gate:
+                    rel[t].mul_(factor)  # in place: a view of its group's block, which stays consistent
         for block, dest in zip(whole, (rel, unc)):
             if len(dest) > 1:
                 dest[BOTH] = block.mean(0) if block is not None else torch.stack([dest[t] for t in self.taps if t in dest]).mean(0)
@@ -274,12 +293,12 @@ class PackedEstimators:
         self._sync()
         if self._pairs is None:
             return None
-        centres = {t: s.mean.detach() for t, e in self.reliability.items() if (s := standardizer_of(e)) is not None}
-        xs = self._inputs({t: features[t] for t in self.taps}, centres)
+        stats = self._standardisation()
+        xs = self._inputs({t: features[t] for t in self.taps}, stats)
         rows = next(iter(xs.values())).shape[0]
         out: Terms = {}
         for pairs, taps in groups_of(self._pairs, self.taps, rows <= self.stack_rows and len(self.taps) > 1):
-            out.update(_group_terms(pairs, taps, xs, n, centres))
+            out.update(_group_terms(pairs, taps, xs, n, stats))
         order = [(k, t) for k, ests in ((RELIABILITY, self.reliability), (RND, self.rnd)) for t in ests]
         return {k: out[k] for k in order}
 

@@ -185,6 +185,23 @@ def test_user_mlp_with_activation_settings_is_fused_exactly_as_given() -> None:
     m.detach()
 
 
+def test_bias_free_later_layers_are_packed() -> None:
+    net = nn.Sequential(nn.Linear(20, 10), nn.Softsign(), nn.Linear(10, 6, bias=False), nn.Softsign(), nn.Linear(6, 3, bias=False))
+    m, ref = (ReliabilityMonitor(q_net(), BoxSampler(-torch.ones(20), torch.ones(20)), rnd=False, estimator_kwargs={"network": net})
+              for _ in range(2))
+    ref.fused = False
+    g = torch.Generator().manual_seed(4)
+    for _ in range(5):
+        obs, irr = torch.randn(32, 20, generator=g), torch.rand(32, 20, generator=g)
+        la, lb = m.update(obs, irr), ref.update(obs, irr)
+        assert la == pytest.approx(lb, rel=1e-4, abs=1e-7)
+    obs = torch.randn(9, 20) * 3
+    assert m._scorer(m.features(obs)) is not None
+    assert_agree(*both_paths(m, obs))
+    m.detach()
+    ref.detach()
+
+
 def test_fused_update_matches_update() -> None:
     a = ReliabilityEstimator(20, hidden=(16,), out_features=4, seed=0)
     b = copy.deepcopy(a)

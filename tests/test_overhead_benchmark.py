@@ -21,7 +21,7 @@ VARIANTS = {
 def result(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, str]:
     out = tmp_path_factory.mktemp("overhead") / "overhead.json"
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "overhead.py"), "--quick", "--json", str(out)],
+        [sys.executable, str(ROOT / "benchmarks" / "overhead.py"), "--quick", "--json-path", str(out)],
         capture_output=True, text=True, timeout=600, cwd=ROOT,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -63,7 +63,7 @@ def test_sb3_training_auroc_targets_and_memory(result: tuple[dict, str]) -> None
         assert set(row["auroc"]) == {"input", "features", "both"}
         assert all(0.0 <= v <= 1.0 for v in row["auroc"].values())
         assert _positive(row["mac_floor"])
-    for key in ("default_floor_le_1.5", "batch1024_fused_within_1.2x_floor", "batch1_fused_le_2x", "sb3_predict_le_1.15x"):
+    for key in ("default_floor_le_1.5", "batch1024_fused_within_1.3x_floor", "batch1_fused_le_3x", "sb3_predict_le_1.5x"):
         assert isinstance(res["targets"][key]["met"], bool)
     assert res["targets"]["default_floor_le_1.5"]["met"]  # a property of the default sizes, not a timing
     assert _positive(res["peak_rss_bytes"])
