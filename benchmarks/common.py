@@ -170,7 +170,7 @@ def train_sb3(cfg: AgentConfig, seed: int, quadrant: int | None, samplers: dict[
     monitors = {name: make_monitor(model, s, rnd=(i == 0), seed=seed) for i, (name, s) in enumerate(samplers.items())}
     untrained = _untrained(monitors)
     callbacks = [
-        ReliabilityCallback(m, train_freq=cfg.estimator_every, batch_size=cfg.estimator_batch, learning_starts=cfg.learning_starts)
+        ReliabilityCallback(m, train_freq=cfg.estimator_every * cfg.n_envs, batch_size=cfg.estimator_batch, learning_starts=cfg.learning_starts)
         for m in monitors.values()
     ]
 

@@ -53,7 +53,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     )
     # The two lines that add reliability: a monitor beside the model, a callback for learn().
     reliable = ReliableModel(model, ConsistentStateSampler(), seed=args.seed)
-    callback = reliable.callback(batch_size=args.batch_size, train_freq=args.monitor_freq)
+    callback = reliable.callback(batch_size=args.batch_size, train_freq=args.monitor_freq * args.num_envs)
     model.learn(args.timesteps, callback=callback)
 
     def policy(obs: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:

@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     model = PPO("MlpPolicy", make_vec_env("CartPole-v1", n_envs=8, seed=args.seed), n_steps=32, batch_size=256,
                 gae_lambda=0.8, gamma=0.98, n_epochs=20, ent_coef=0.0, learning_rate=1e-3, seed=args.seed, device="cpu")
     reliable = ReliableModel(model, BoxSampler(-WIDE, WIDE), seed=args.seed)
-    callback = reliable.callback(batch_size=1024, train_freq=16)
+    callback = reliable.callback(batch_size=1024, train_freq=16 * 8)  # timesteps: every 16 steps of the 8 envs
     model.learn(args.timesteps, callback=callback)
 
     env = gym.make("CartPole-v1")

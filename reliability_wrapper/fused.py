@@ -178,6 +178,7 @@ class PackedEstimators:
         self.reliability, self.rnd = reliability, rnd
         self.stack_rows = int(stack_rows)
         self._modules: list[nn.Module] = []
+        self._nets: list[int] = []
         self._key: tuple[Any, ...] | None = None
         self._groups: dict[bool, list[_ScoreGroup]] = {}
         self._pairs: list[Pair] | None = None
@@ -186,18 +187,19 @@ class PackedEstimators:
 
     def _sync(self) -> None:
         modules = [*self.reliability.values(), *self.rnd.values()]
-        if len(modules) != len(self._modules) or any(m is not o for m, o in zip(modules, self._modules)):
-            self.taps, self._modules, self._key = list(self.reliability or self.rnd), modules, None
+        nets = [id(m) for e in modules for m in e.children()]  # a network replaced by another
+        if len(modules) != len(self._modules) or any(m is not o for m, o in zip(modules, self._modules)) or nets != self._nets:
+            self.taps, self._modules, self._nets, self._key = list(self.reliability or self.rnd), modules, nets, None
             self._tensors = [t for m in modules for t in (*m.parameters(), *m.buffers())]
+            self._pairs = pairs_of(self.reliability, self.rnd)
+            self._sizes = {t: e.in_features for t, e in (self.reliability or self.rnd).items()}
         key = (*map(_version, self._tensors), *map(torch.Tensor.data_ptr, self._tensors))
         if key == self._key:
             return
         self._groups = {}
-        self._pairs = pairs_of(self.reliability, self.rnd)
         self._untrained = any(int(e.updates_) == 0 for e in self.reliability.values())
         est0 = self._modules[0]
         self._dtype, self._device = est0.dtype, est0.device
-        self._sizes = {t: e.in_features for t, e in (self.reliability or self.rnd).items()}
         self._stats = self._standardisation()
         self._key = key
         self.refreshes += 1

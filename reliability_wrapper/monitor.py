@@ -129,13 +129,14 @@ class ReliabilityMonitor(nn.Module):
     # -- plumbing ----------------------------------------------------------------
     @contextlib.contextmanager
     def _eval_mode(self) -> Iterator[None]:
-        was = [(m, m.training) for m in self.policy.modules()]
-        self.policy.eval()
+        training = [m for m in self.policy.modules() if m.training]  # usually none while an agent collects
+        for m in training:
+            m.__dict__["training"] = False  # what eval() sets, without nn.Module.__setattr__'s lookups
         try:
             yield
         finally:
-            for m, mode in was:
-                m.training = mode
+            for m in training:
+                m.__dict__["training"] = True
 
     def _to_policy(self, obs: torch.Tensor) -> torch.Tensor:
         p = self._first_param  # the Parameter object stays when the policy moves; its device follows

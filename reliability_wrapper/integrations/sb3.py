@@ -174,17 +174,18 @@ def make_monitor(
 class ReliabilityCallback(BaseCallback):
     """Train a monitor's estimators from the agent's own buffer while ``model.learn()`` runs.
 
-    Every ``train_freq`` environment steps (calls of ``_on_step``) it takes ``gradient_steps``
-    updates on ``batch_size`` observations drawn, with replacement, from the replay buffer
+    Every ``train_freq`` timesteps (counted over all envs, as ``model.num_timesteps``, so
+    a run trains as often whatever its number of envs) it takes ``gradient_steps`` updates
+    on ``batch_size`` observations drawn, with replacement, from the replay buffer
     (off-policy) or the current rollout buffer (on-policy). Indices come from a dedicated
     ``numpy.random.Generator`` seeded from the monitor's seed, so the agent's learning is
     unchanged. Logs ``<term>/reliability/<tap>`` and ``loss/rnd/<tap>`` (:mod:`reliability_wrapper.keys`) through SB3's logger.
 
     :param monitor: the monitor built on this agent (see :func:`make_monitor`).
-    :param train_freq: calls of ``_on_step`` (vector-env steps) between updates. The default 64
-        keeps ``learn()`` within about 1.15x of plain SB3 DQN on the point-mass task with 8 envs
-        and batch 1024 for both (``benchmarks/sb3_callback_overhead.py``); 16 costs about 1.7x.
-    :param batch_size: observations per update (paper: 1024).
+    :param train_freq: timesteps between updates. The defaults (64 and batch 256) train 781
+        updates over a 50,000-step run and keep ``learn()`` within the overheads measured by
+        ``benchmarks/sb3_callback_overhead.py`` (``docs/performance.md``).
+    :param batch_size: observations per update (the paper: 1024; 256 by default, see above).
     :param gradient_steps: updates each time.
     :param learning_starts: no updates before this many timesteps.
     :param verbose: SB3 verbosity.
@@ -194,7 +195,7 @@ class ReliabilityCallback(BaseCallback):
         self,
         monitor: ReliabilityMonitor,
         train_freq: int = 64,
-        batch_size: int = 1024,
+        batch_size: int = 256,
         gradient_steps: int = 1,
         learning_starts: int = 0,
         verbose: int = 0,
@@ -212,6 +213,7 @@ class ReliabilityCallback(BaseCallback):
         self.updates = 0
         self.last_logs: dict[str, float] = {}
         self._pending = 0
+        self._due = 0  # updates owed so far: (num_timesteps - learning_starts) // train_freq
 
     def _init_callback(self) -> None:
         if self.model.policy is not self.monitor.policy:
@@ -243,8 +245,10 @@ class ReliabilityCallback(BaseCallback):
     def _on_step(self) -> bool:
         if self.num_timesteps < self.learning_starts:
             return True
-        if self.n_calls % self.train_freq == 0:
-            self._pending += self.gradient_steps
+        due = (self.num_timesteps - self.learning_starts) // self.train_freq
+        if due > self._due:
+            self._pending += (due - self._due) * self.gradient_steps
+            self._due = due
         while self._pending > 0:
             batch = self.sample()
             if batch is None:
