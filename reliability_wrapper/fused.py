@@ -337,7 +337,6 @@ def fused_update(est: ReliabilityEstimator, trained: Any, irrelevant: Any) -> di
     :return: the loss terms as floats, as :meth:`ReliabilityEstimator.update`.
     """
     t, i = est._check(trained, "trained"), est._check(irrelevant, "irrelevant")
-    if hasattr(est, "observe"):
-        est.observe(t)
+    est.observe(t)
     terms = PackedEstimators({"x": est}, {}).loss({"x": torch.cat([t, i])}, t.shape[0])
     return train_step([(est, terms[(RELIABILITY, "x")] if terms is not None else est.loss(t, i))])[0]

@@ -16,11 +16,11 @@ from torch import nn
 
 from ._validation import ReliabilityInputError
 from .estimator import ReliabilityEstimator
-from .keys import BOTH, RELIABILITY, RND, flat_key, term_key
+from .keys import BOTH, INPUT, RELIABILITY, RND, flat_key, term_key
 from ._pair import train_step
 from .fused import PackedEstimators, all_finite
 from .rnd import RNDEstimator
-from .samplers import as_sampler, draw
+from .samplers import as_sampler, draw, observe
 from .types import SamplerLike
 from .taps import TapModifiedError, TapSet, TapSpec, input_of
 
@@ -78,6 +78,12 @@ class ReliabilityMonitor(nn.Module):
         (:mod:`~reliability_wrapper.fused`: a few large matrix products for every pair and
         one backward pass); the unfused path is the reference implementation. A plain
         attribute: set it to switch.
+
+    Every tap's reliability is also multiplied by the ``"input"`` tap's far-state factor
+    (:mod:`~reliability_wrapper.standardizer`), when there is an ``"input"`` tap: a state
+    far from every trained observation reads 0 on the feature taps too, even where the
+    policy maps it onto familiar features. ``input_factor`` (a plain attribute, default
+    True) turns that off.
     """
 
     def __init__(
@@ -124,6 +130,7 @@ class ReliabilityMonitor(nn.Module):
                 self.rnd[name] = RNDEstimator(size, **{"seed": self.seed + 1000 + i, **rkw})
         self.to(feats[next(iter(feats))].device)
         self.fused = bool(fused)
+        self.input_factor = True
         self._scorer = PackedEstimators(self.reliability, self.rnd)
 
     # -- plumbing ----------------------------------------------------------------
@@ -171,11 +178,16 @@ class ReliabilityMonitor(nn.Module):
             return self._score_features(features)
 
     def _score_features(self, features: Mapping[str, torch.Tensor]) -> MonitorOutput:
+        gate = INPUT if self.input_factor and INPUT in self.reliability else None
         if self.fused:
-            scores = self._scorer(features)
+            scores = self._scorer(features, gate)
             if scores is not None:  # None: untrained (exact 0 needs the unfused path) or not fusable
                 return MonitorOutput(None, *scores)
         rel = {n: self.reliability[n].reliability(_flatten(features[n])) for n in self.feature_sizes}
+        if gate is not None and self.reliability[gate].far_decay is not None:
+            est = self.reliability[gate]
+            factor = est.prepare(est._check(_flatten(features[gate])))[1]
+            rel = {n: v if n == gate else v * factor for n, v in rel.items()}
         unc = {n: self.rnd[n].uncertainty(_flatten(features[n])) for n in self.rnd}
         return MonitorOutput(None, _with_both(rel), _with_both(unc))
 
@@ -198,14 +210,24 @@ class ReliabilityMonitor(nn.Module):
             return {k: _flatten(v) for k, v in self._run(self._to_policy(obs))[1].items()}
 
     def _training_features(self, obs: Any, irrelevant: Any) -> tuple[dict[str, torch.Tensor], int]:
-        """Tap features of ``[obs; irrelevant]`` in one policy pass, and ``len(obs)``."""
+        """Tap features of ``[obs; irrelevant]`` in one policy pass, and ``len(obs)``.
+
+        Like a BatchNorm layer in training mode, this folds the trained observations into
+        what is fitted to them: the sampler (:func:`~reliability_wrapper.samplers.observe`)
+        and each reliability estimator's running input statistics.
+        """
         obs = torch.as_tensor(obs) if not isinstance(obs, torch.Tensor) else obs
         if obs.dim() == 0 or obs.shape[0] == 0:
             raise ReliabilityInputError(f"update needs a non-empty batch of observations, got shape {tuple(obs.shape)}")
+        observe(self.sampler, obs)  # samplers fitted to the trained observations (ShellSampler)
         if irrelevant is None:
             irrelevant = draw(self.sampler, obs.shape[0], self.generator)
         irrelevant = irrelevant.to(device=obs.device, dtype=obs.dtype) if obs.is_floating_point() else irrelevant
-        return self.features(torch.cat([obs, irrelevant])), obs.shape[0]
+        n = obs.shape[0]
+        feats = self.features(torch.cat([obs, irrelevant]))
+        for tap, est in self.reliability.items():
+            est.observe(feats[tap][:n])  # running statistics of the trained features (no gradient)
+        return feats, n
 
     def _terms(self, feats: Mapping[str, torch.Tensor], n: int) -> list[tuple[Any, str, str, dict[str, torch.Tensor]]]:
         """``(estimator, kind, tap, differentiable terms)`` of every estimator, packed when ``fused``."""
@@ -223,6 +245,8 @@ class ReliabilityMonitor(nn.Module):
 
     def loss(self, obs: torch.Tensor, irrelevant: torch.Tensor | None = None) -> dict[tuple[str, str, str], torch.Tensor]:
         """Every estimator's loss terms on one batch, differentiable in the estimators only.
+
+        Folds ``obs`` into the sampler and the running input statistics first, as :meth:`update`.
 
         :param obs: trained observations; irrelevant ones as in :meth:`update`.
         :return: ``{(term, kind, tap): tensor}`` (:func:`~reliability_wrapper.keys.term_key`
@@ -242,9 +266,6 @@ class ReliabilityMonitor(nn.Module):
         :return: ``{"<term>/reliability/<tap>": float, "loss/rnd/<tap>": float}`` (:mod:`reliability_wrapper.keys`).
         """
         feats, n = self._training_features(obs, irrelevant)
-        for tap, est in self.reliability.items():
-            if hasattr(est, "observe"):  # running input statistics of the trained states
-                est.observe(feats[tap][:n])
         steps = self._terms(feats, n)
         values = train_step([(est, terms) for est, _, _, terms in steps])
         return {term_key(term, kind, tap): v for (_, kind, tap, _), vals in zip(steps, values) for term, v in vals.items()}
