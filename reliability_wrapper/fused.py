@@ -60,6 +60,7 @@ from ._validation import as_batch
 from .estimator import ReliabilityEstimator, one_sided_abs
 from .keys import BOTH, RELIABILITY, RND
 from .rnd import RNDEstimator
+from .standardizer import RunningStandardizer
 
 __all__ = ["PackedEstimators", "all_finite", "fused_update", "mlp_layers"]
 
@@ -108,20 +109,54 @@ class _ScoreGroup:
             return torch.addmm(self.bl[0], self.wl[0], h[0]).unsqueeze(0)
         return torch.baddbmm(self.bl, self.wl, h)
 
-    def scores(self, x: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None]:
-        """``(reliability (R, N), uncertainty (U, N))`` of the group's pairs, reliability first."""
+    def scores(self, x: torch.Tensor, factors: bool = True) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """``(reliability (R, N), uncertainty (U, N))`` of the group's pairs, reliability first (``factors``: with far-state factors)."""
         d = self.diff(x)
         r = u = None
         if self.n_rel:
             # softsign(mean_k |d|) = s / (k + s) with s = sum_k |d|; overflow (NaN) -> 0
             s = (d[: self.n_rel] if self.unc_taps else d).abs_().sum(1)
             r = torch.nan_to_num_(s.div_(s + self.out), nan=0.0)
-            for i, lo, hi, std in self.factors:
+            for i, lo, hi, std in self.factors if factors else ():
                 r[i].mul_(std.factor(x[:, lo:hi]))  # the tap's columns are its z-scores
         if self.unc_taps:
             big = torch.finfo(d.dtype).max
             u = torch.nan_to_num_((d[self.n_rel :] if self.n_rel else d).square_().mean(1), nan=big, posinf=big)
         return r, u
+
+
+class _FactorPlan:
+    """Every far-state factor of one stacked group, the gate's included, in a few operations.
+
+    For :class:`~reliability_wrapper.standardizer.RunningStandardizer`: ``m_t = mean_k z_k^2``
+    over tap ``t``'s columns is one product ``z^2 @ S`` (``S`` holds ``1 / (width tail)``), then
+    ``exp(-decay relu(m / tail - 1))`` for all taps at once, as its :meth:`factor`.
+    """
+
+    def __init__(self, group: _ScoreGroup, total: int, gate: str | None) -> None:
+        rel = [pr for pr in group.pairs if pr.kind == RELIABILITY]
+        taps = [pr.tap for pr in rel if pr.has_factor]
+        std0 = rel[0].standardizer if rel else None
+        w = std0.tail if std0 is not None else torch.zeros(())
+        self.s = w.new_zeros(total, len(taps))
+        self.neg_decay = w.new_tensor([-pr.standardizer.decay for pr in rel if pr.has_factor])
+        for j, pr in enumerate(pr for pr in rel if pr.has_factor):
+            lo, hi = group.offsets[pr.tap]
+            self.s[lo:hi, j] = 1.0 / ((hi - lo) * float(pr.standardizer.tail))
+        # reliability row i takes factor column own[i] (or none) times the gate's column (or none)
+        g = taps.index(gate) if gate in taps else None
+        self.cols = [[c for c in ((taps.index(pr.tap) if pr.has_factor else None), (g if pr.tap != gate else None)) if c is not None] for pr in rel]
+
+    def apply(self, r: torch.Tensor, x: torch.Tensor) -> None:
+        """Multiply the ``(R, N)`` reliabilities by their factors, from the ``(N, total)`` group input."""
+        f = torch.mm(x.square(), self.s).sub_(1.0).relu_().mul_(self.neg_decay).exp_().nan_to_num_(nan=0.0)  # (N, F)
+        for i, cols in enumerate(self.cols):
+            for c in cols:
+                r[i].mul_(f[:, c])
+
+
+def _plannable(group: _ScoreGroup) -> bool:
+    return all(type(pr.standardizer) is RunningStandardizer for pr in group.pairs if pr.has_factor)
 
 
 def _group_terms(pairs: list[Pair], taps: list[str], xs: Mapping[str, torch.Tensor], n: int, stats: Mapping[str, Stats]) -> Terms:
@@ -258,16 +293,19 @@ class PackedEstimators:
         rel: dict[str, torch.Tensor] = {}
         unc: dict[str, torch.Tensor] = {}
         whole: list[torch.Tensor | None] = [None, None]  # a (T, N) block holding every tap, if one does
+        plan = self._plan(groups, gate) if stacked and len(groups) == 1 else None
         for g in groups:
             x = xcat if stacked else (xs[g.taps[0]] if len(g.taps) == 1 else torch.cat([xs[t] for t in g.taps], 1))
-            r, u = g.scores(x)
+            r, u = g.scores(x, factors=plan is None)
+            if plan is not None and r is not None:
+                plan.apply(r, x)
             for i, (block, taps, dest) in enumerate(((r, g.rel_taps, rel), (u, g.unc_taps, unc))):
                 if block is not None:
                     dest.update(zip(taps, block.unbind(0)))
                     if len(taps) == len(self.taps):
                         whole[i] = block
         est = self.reliability[gate] if gate is not None and gate in self.reliability else None
-        if est is not None and getattr(est, "far_decay", None) is not None and gate in self._stats:
+        if plan is None and est is not None and getattr(est, "far_decay", None) is not None and gate in self._stats:
             factor = standardizer_of(est).factor(xs[gate])  # xs[gate] holds its z-scores
             for t in rel:
                 if t != gate:
@@ -279,6 +317,16 @@ class PackedEstimators:
             order = [*self.taps, BOTH]
             rel, unc = {k: rel[k] for k in order if k in rel}, {k: unc[k] for k in order if k in unc}
         return rel, unc
+
+    def _plan(self, groups: list[_ScoreGroup], gate: str | None) -> _FactorPlan | None:
+        """The factor plan of the one stacked group, cached with it, when its standardisers allow one."""
+        g = groups[0]
+        if not _plannable(g):
+            return None
+        plans = self._groups.setdefault("plans", {})  # type: ignore[arg-type]
+        if gate not in plans:
+            plans[gate] = _FactorPlan(g, g.w1.shape[1], gate)
+        return plans[gate]
 
     def loss(self, features: Mapping[str, torch.Tensor], n: int) -> Terms | None:
         """Every estimator's differentiable loss terms, from one frozen and one trained pass per group.
