@@ -216,6 +216,7 @@ class PackedEstimators:
         self._nets: list[int] = []
         self._key: tuple[Any, ...] | None = None
         self._groups: dict[bool, list[_ScoreGroup]] = {}
+        self._plans: dict[str | None, _FactorPlan] = {}
         self._pairs: list[Pair] | None = None
         self._untrained = True
         self.refreshes = 0
@@ -231,7 +232,7 @@ class PackedEstimators:
         key = (*map(_version, self._tensors), *map(torch.Tensor.data_ptr, self._tensors))
         if key == self._key:
             return
-        self._groups = {}
+        self._groups, self._plans = {}, {}
         self._untrained = any(int(e.updates_) == 0 for e in self.reliability.values())
         est0 = self._modules[0]
         self._dtype, self._device = est0.dtype, est0.device
@@ -323,10 +324,9 @@ class PackedEstimators:
         g = groups[0]
         if not _plannable(g):
             return None
-        plans = self._groups.setdefault("plans", {})  # type: ignore[arg-type]
-        if gate not in plans:
-            plans[gate] = _FactorPlan(g, g.w1.shape[1], gate)
-        return plans[gate]
+        if gate not in self._plans:
+            self._plans[gate] = _FactorPlan(g, g.w1.shape[1], gate)
+        return self._plans[gate]
 
     def loss(self, features: Mapping[str, torch.Tensor], n: int) -> Terms | None:
         """Every estimator's differentiable loss terms, from one frozen and one trained pass per group.
