@@ -1,28 +1,189 @@
-"""Plumbing shared by the two-network estimators: checks, device, and the one optimiser step.
+"""Plumbing shared by the two-network estimators: checks, device, and the one guarded optimiser step.
 
-Every training path (:meth:`ReliabilityEstimator.update`, :meth:`RNDEstimator.update`,
-:meth:`ReliabilityMonitor.update` fused or not, the SB3 callback and the TorchRL loss,
-which go through the monitor) ends in :func:`train_step`.
+Every training path (:meth:`PairEstimator._step`, :func:`~reliability_wrapper.fused.fused_update`,
+:meth:`ReliabilityMonitor.update` fused or not, and through it the SB3 callback and the
+TorchRL loss) ends in :func:`train_step` (several estimators, one backward pass) or
+:func:`guarded_update` (one estimator), one implementation, which guarantees
+that an update never leaves weights, optimiser state or buffers non-finite: a non-finite
+loss, non-finite gradients, or non-finite weights, Adam moments or running statistics after
+the step restore the estimator exactly as it was before the call (weights, optimiser state,
+every buffer: ``updates_`` and the running statistics) and raise
+:class:`~reliability_wrapper.ReliabilityUpdateError`. :func:`restoring` (what
+:meth:`ReliabilityMonitor.transaction` uses) restores several estimators at once when a
+block fails, so a refusal by one also undoes the steps the others took before it.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+import contextlib
+import math
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from typing import Any
 
 import torch
 from torch import nn
 
-from ._validation import as_batch
+from ._validation import ReliabilityInputError, ReliabilityUpdateError, as_batch, check_estimator_config
 from .networks import first_parameter
 
+#: Estimator constructors call this (re-exported name): every hyper-parameter checked up front.
+check_config = check_estimator_config
 
-def check_common(in_features: Any, lr: float) -> None:
-    """Reject a bad input width or learning rate before any network is built."""
-    if not (isinstance(in_features, int) and not isinstance(in_features, bool) and in_features > 0):
-        raise ValueError(f"in_features must be a positive int, got {in_features!r}")
-    if lr <= 0:
-        raise ValueError(f"lr must be > 0, got {lr}")
+
+def _finite(tensors: list[torch.Tensor]) -> bool:
+    """Whether every value of every tensor is finite: one fused max-abs over the list, one sync."""
+    tensors = [t.detach() for t in tensors if t.is_floating_point() and t.numel()]
+    if not tensors:
+        return True
+    with torch.no_grad():
+        return bool(torch.stack(torch._foreach_norm(tensors, math.inf)).isfinite().all())
+
+
+class _Snapshot:
+    """Copies of an estimator's trained weights, optimiser state and buffers, restorable bit for bit."""
+
+    def __init__(self, est: PairEstimator) -> None:
+        self.est = est
+        self.params = [p for g in est.optimizer.param_groups for p in g["params"]]
+        self.weights = [p.detach().clone() for p in self.params]
+        state = est.optimizer.state
+        self.state = {
+            id(p): {k: (v.clone() if isinstance(v, torch.Tensor) else v) for k, v in state[p].items()}
+            for p in self.params
+            if p in state
+        }
+        self.buffers = list(est.buffers())  # updates_, running statistics, ...
+        self.buffer_values = [b.detach().clone() for b in self.buffers]
+
+    def restore(self) -> None:
+        est = self.est
+        with torch.no_grad():
+            for p, w in zip(self.params, self.weights):
+                p.copy_(w)
+            for b, v in zip(self.buffers, self.buffer_values):
+                b.copy_(v)
+        for p in self.params:
+            saved = self.state.get(id(p))
+            if saved is None:
+                est.optimizer.state.pop(p, None)
+            else:
+                est.optimizer.state[p] = {k: (v.clone() if isinstance(v, torch.Tensor) else v) for k, v in saved.items()}
+        est.optimizer.zero_grad(set_to_none=True)
+
+
+@contextlib.contextmanager
+def restoring(estimators: Iterable[PairEstimator]) -> Iterator[None]:
+    """The estimators exactly as at entry (weights, optimiser state, buffers) if the block raises.
+
+    :param estimators: every estimator the block may change.
+    """
+    snaps = [_Snapshot(est) for est in estimators]
+    try:
+        yield
+    except BaseException:
+        for snap in reversed(snaps):
+            snap.restore()
+        raise
+
+
+def guarded_update(est: PairEstimator, compute: Callable[[], dict[str, torch.Tensor]]) -> dict[str, float]:
+    """Run ``compute()`` and one optimiser step on its ``"loss"``, never leaving the estimator non-finite.
+
+    ``compute`` may change buffers first (e.g. fold the batch into running statistics):
+    the snapshot is taken before it runs, so a refusal, or any error inside, restores
+    those too.
+
+    :param est: the estimator whose trained network (and optimiser) takes the step.
+    :param compute: returns ``{"loss": differentiable scalar, ...}``; every term is returned as a float.
+    :return: the terms as floats; ``est.updates_`` has grown by one.
+    :raises ReliabilityUpdateError: if the loss, the gradients, or the weights, optimiser
+        state or buffers after the step are not finite; the estimator is then exactly as before.
+    """
+    snap = _Snapshot(est)
+    try:
+        return _step(est, compute(), snap)
+    except BaseException:
+        snap.restore()
+        raise
+
+
+def guarded_step(est: PairEstimator, terms: dict[str, torch.Tensor]) -> dict[str, float]:
+    """:func:`guarded_update` of terms already computed (nothing changed before the call)."""
+    return guarded_update(est, lambda: terms)
+
+
+def _step(est: PairEstimator, terms: dict[str, torch.Tensor], snap: _Snapshot) -> dict[str, float]:
+    return _steps([(est, terms)], [snap], [f"{type(est).__name__}.{est.trained_name}"])[0]
+
+
+def train_step(steps: Sequence[tuple[PairEstimator, Mapping[str, torch.Tensor]]], names: Sequence[str] | None = None) -> list[dict[str, float]]:
+    """One guarded optimiser step of several estimators on their own losses, in one backward pass.
+
+    Each estimator's ``terms["loss"]`` depends on its own trained network only, so the
+    gradient of their sum is every estimator's own gradient; then each estimator's own
+    optimiser steps and its ``updates_`` grows by one. All or nothing: if any loss, gradient,
+    weight, Adam moment or buffer would be non-finite, every estimator is restored exactly
+    as it was and :class:`~reliability_wrapper.ReliabilityUpdateError` names the one at fault.
+
+    :param steps: ``(estimator, terms)`` pairs; ``terms`` holds a differentiable ``"loss"``
+        and any other scalars to report.
+    :param names: how errors name each estimator (default its class and trained network).
+    :return: per estimator, its terms as floats (read with one device synchronisation).
+    :raises ReliabilityUpdateError: on a refused step; every estimator is then unchanged.
+    """
+    snaps = [_Snapshot(est) for est, _ in steps]
+    names = list(names) if names is not None else [f"{type(est).__name__}.{est.trained_name}" for est, _ in steps]
+    try:
+        return _steps(steps, snaps, names)
+    except BaseException:
+        for snap in reversed(snaps):
+            snap.restore()
+        raise
+
+
+def _steps(steps: Sequence[tuple[PairEstimator, Mapping[str, torch.Tensor]]], snaps: list[_Snapshot], names: list[str]) -> list[dict[str, float]]:
+    flat = torch.stack([v.detach().reshape(()).double() for _, terms in steps for v in terms.values()]).tolist()
+    values, i = [], 0
+    for _, terms in steps:
+        values.append(dict(zip(terms, flat[i : i + len(terms)])))
+        i += len(terms)
+    hint = "scale or clip the observations/features (e.g. VecNormalize), or lower lr"
+    unchanged = "update refused, weights, optimiser state and statistics unchanged"
+    for name, vals in zip(names, values):
+        if not math.isfinite(vals["loss"]):
+            raise ReliabilityUpdateError(
+                f"{name}: the loss is {vals['loss']} on this batch (its values overflow the network); {unchanged}; {hint}"
+            )
+    ests = [est for est, _ in steps]
+    for est in ests:
+        est.optimizer.zero_grad(set_to_none=True)
+    losses = [terms["loss"] for _, terms in steps]
+    (losses[0] if len(losses) == 1 else torch.stack(losses).sum()).backward()
+    for est, name in zip(ests, names):
+        try:
+            est.optimizer.step()
+        except RuntimeError as exc:  # e.g. a step size that overflows the parameters' dtype
+            raise ReliabilityUpdateError(f"{name}: the optimiser step failed ({exc}); {unchanged}; {hint}") from exc
+    # One check after the step covers non-finite gradients too (they make the step non-finite);
+    # the first moment stays finite whenever gradients, weights and second moments are.
+    def watched(est: PairEstimator, snap: _Snapshot) -> list[torch.Tensor]:
+        state = [st["exp_avg_sq"] for p in snap.params if "exp_avg_sq" in (st := est.optimizer.state.get(p, {}))]
+        return [*snap.params, *state, *snap.buffers]
+
+    if not _finite([t for est, snap in zip(ests, snaps) for t in watched(est, snap)]):
+        for est, snap, name, vals in zip(ests, snaps, names, values):
+            if _finite(watched(est, snap)):
+                continue
+            if not _finite([p.grad for p in snap.params if p.grad is not None]):
+                cause = "non-finite gradients on this batch"
+            elif not _finite(snap.buffers):
+                cause = "the batch would make the running statistics non-finite"
+            else:
+                cause = "the optimiser step would make weights or Adam moments non-finite"
+            raise ReliabilityUpdateError(f"{name}: {cause} (loss {vals['loss']}); {unchanged}; {hint}")
+    for est in ests:
+        est.updates_ += 1
+    return values
 
 
 class PairEstimator(nn.Module):
@@ -52,33 +213,17 @@ class PairEstimator(nn.Module):
     def _check(self, x: Any, name: str = "input") -> torch.Tensor:
         return as_batch(x, features=self.in_features, dtype=self.dtype, device=self.device, name=name)
 
+    def _check_train(self, x: Any, name: str) -> torch.Tensor:
+        """A training batch: as :meth:`_check`, and never empty (a mean over no rows is NaN)."""
+        x = self._check(x, name)
+        if x.shape[0] == 0:
+            raise ReliabilityInputError(f"{name}: an update needs a non-empty batch, got shape {tuple(x.shape)}")
+        return x
+
     def _step(self, terms: dict[str, torch.Tensor]) -> dict[str, float]:
-        """One optimiser step on ``terms["loss"]``; the frozen network never moves."""
-        return train_step([(self, terms)])[0]
+        """One guarded optimiser step on ``terms["loss"]``; the frozen network never moves."""
+        return guarded_step(self, terms)
 
-
-def train_step(steps: Sequence[tuple[PairEstimator, Mapping[str, torch.Tensor]]]) -> list[dict[str, float]]:
-    """One optimiser step of several estimators on their own losses, in one backward pass.
-
-    Each estimator's ``terms["loss"]`` depends on its own trained network only, so the
-    gradient of their sum is every estimator's own gradient; then each estimator's own
-    optimiser steps and its ``updates_`` grows by one. The frozen networks never move.
-
-    :param steps: ``(estimator, terms)`` pairs; ``terms`` holds a differentiable ``"loss"``
-        and any other scalars to report.
-    :return: per estimator, its terms as floats (read with one device synchronisation).
-    """
-    ests = [est for est, _ in steps]
-    for est in ests:
-        est.optimizer.zero_grad(set_to_none=True)
-    losses = [terms["loss"] for _, terms in steps]
-    (losses[0] if len(losses) == 1 else torch.stack(losses).sum()).backward()
-    for est in ests:
-        est.optimizer.step()
-        est.updates_ += 1
-    values = torch.stack([v.detach().reshape(()) for _, terms in steps for v in terms.values()]).tolist()
-    out, i = [], 0
-    for _, terms in steps:
-        out.append(dict(zip(terms, values[i : i + len(terms)])))
-        i += len(terms)
-    return out
+    def _update(self, compute: Callable[[], dict[str, torch.Tensor]]) -> dict[str, float]:
+        """:func:`guarded_update`: ``compute`` may fold the batch into buffers before the loss."""
+        return guarded_update(self, compute)

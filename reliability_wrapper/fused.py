@@ -55,7 +55,6 @@ from torch import nn
 from torch.nn import functional as F
 
 from ._packing import Pair, Stats, distance, groups_of, mlp_layers, pack, pairs_of, run, softsign_, standardizer_of
-from ._pair import train_step
 from ._validation import as_batch
 from .estimator import ReliabilityEstimator, one_sided_abs
 from .keys import BOTH, RELIABILITY, RND
@@ -384,7 +383,12 @@ def fused_update(est: ReliabilityEstimator, trained: Any, irrelevant: Any) -> di
     :param irrelevant: generated irrelevant states.
     :return: the loss terms as floats, as :meth:`ReliabilityEstimator.update`.
     """
-    t, i = est._check(trained, "trained"), est._check(irrelevant, "irrelevant")
-    est.observe(t)
-    terms = PackedEstimators({"x": est}, {}).loss({"x": torch.cat([t, i])}, t.shape[0])
-    return train_step([(est, terms[(RELIABILITY, "x")] if terms is not None else est.loss(t, i))])[0]
+    t = est._check_train(trained, "trained")
+    i = est._check_train(irrelevant, "irrelevant")
+
+    def terms() -> dict[str, torch.Tensor]:
+        est.observe(t)  # inside the guard: a refused step restores the statistics too
+        packed = PackedEstimators({"x": est}, {}).loss({"x": torch.cat([t, i])}, t.shape[0])
+        return packed[(RELIABILITY, "x")] if packed is not None else est.loss(t, i)
+
+    return est._update(terms)

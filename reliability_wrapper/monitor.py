@@ -7,6 +7,7 @@ Sign convention: ``reliability`` is larger = more trustworthy, in ``[0, 1]``;
 from __future__ import annotations
 
 import contextlib
+import copy
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -17,7 +18,7 @@ from torch import nn
 from ._validation import ReliabilityInputError
 from .estimator import ReliabilityEstimator
 from .keys import BOTH, INPUT, RELIABILITY, RND, flat_key, term_key
-from ._pair import train_step
+from ._pair import restoring, train_step
 from .fused import PackedEstimators, all_finite
 from .rnd import RNDEstimator
 from .samplers import as_sampler, draw, observe
@@ -51,6 +52,15 @@ def _with_both(scores: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     if len(scores) > 1:
         scores[BOTH] = torch.stack(list(scores.values())).mean(0)
     return scores
+
+
+@contextlib.contextmanager
+def _naming(where: str) -> Iterator[None]:
+    """Prefix an estimator's input or update error with the tap it belongs to."""
+    try:
+        yield
+    except ReliabilityInputError as exc:
+        raise type(exc)(f"{where}: {exc}") from exc
 
 
 def _flatten(x: torch.Tensor) -> torch.Tensor:
@@ -114,20 +124,23 @@ class ReliabilityMonitor(nn.Module):
         object.__setattr__(self, "_first_param", next(policy.parameters(), None))
         self.taps = TapSet(taps if taps is not None else {"input": input_of(policy)}).attach()
         try:
-            probe = example if example is not None else draw(self.sampler, 2, torch.Generator().manual_seed(self.seed))
+            probe = example if example is not None else self._draw(2, torch.Generator().manual_seed(self.seed))
+            probe = torch.as_tensor(probe) if not isinstance(probe, torch.Tensor) else probe
+            #: shape of one observation (from the sampler's draws or ``example``); batches must match it
+            self.obs_shape = tuple(probe.shape[1:])
             with torch.no_grad(), self._eval_mode():
                 _, feats = self._run(self._to_policy(probe))
+            self.feature_sizes = {name: int(_flatten(f).shape[-1]) for name, f in feats.items()}
+            ekw, rkw = dict(estimator_kwargs or {}), dict(rnd_kwargs or {})
+            self.reliability = nn.ModuleDict()
+            self.rnd = nn.ModuleDict()
+            for i, (name, size) in enumerate(self.feature_sizes.items()):
+                self.reliability[name] = ReliabilityEstimator(size, **{"seed": self.seed + i, **ekw})
+                if rnd:
+                    self.rnd[name] = RNDEstimator(size, **{"seed": self.seed + 1000 + i, **rkw})
         except BaseException:
             self.taps.detach()
             raise
-        self.feature_sizes = {name: int(_flatten(f).shape[-1]) for name, f in feats.items()}
-        ekw, rkw = dict(estimator_kwargs or {}), dict(rnd_kwargs or {})
-        self.reliability = nn.ModuleDict()
-        self.rnd = nn.ModuleDict()
-        for i, (name, size) in enumerate(self.feature_sizes.items()):
-            self.reliability[name] = ReliabilityEstimator(size, **{"seed": self.seed + i, **ekw})
-            if rnd:
-                self.rnd[name] = RNDEstimator(size, **{"seed": self.seed + 1000 + i, **rkw})
         self.to(feats[next(iter(feats))].device)
         self.fused = bool(fused)
         self.input_factor = True
@@ -145,9 +158,52 @@ class ReliabilityMonitor(nn.Module):
             for m in training:
                 m.__dict__["training"] = True
 
+    def _draw(self, n: int, generator: torch.Generator) -> torch.Tensor:
+        """``n`` sampler draws, checked: a sampler's NaN is the sampler's fault, not the caller's."""
+        x = draw(self.sampler, n, generator)
+        if not all_finite(x):
+            bad = int((~torch.isfinite(x.reshape(n, -1)).all(1)).sum())
+            fitted = callable(getattr(self.sampler, "observe", None))
+            why = " (it is fitted to the trained observations: are they of a sane scale?)" if fitted else ""
+            raise ReliabilityInputError(f"sampler {self.sampler!r} returned NaN or inf in {bad} of {n} rows{why}; fix the sampler")
+        return x
+
+    def _observations(self, obs: Any, name: str = "observations", *, train: bool = False) -> torch.Tensor:
+        """``obs`` as a ``(batch, *obs_shape)`` floating tensor (numpy and sequences converted).
+
+        :raises ReliabilityInputError: on an unconvertible, non-floating, wrongly shaped or
+            (for training) empty batch.
+        """
+        if not isinstance(obs, torch.Tensor):
+            try:
+                obs = torch.as_tensor(obs)
+            except (TypeError, ValueError, RuntimeError) as exc:
+                raise ReliabilityInputError(f"{name}: cannot convert {type(obs).__name__} to a tensor ({exc})") from exc
+        if not obs.is_floating_point():
+            raise ReliabilityInputError(
+                f"{name}: expected floating-point observations (as the sampler returns), got dtype {obs.dtype}; "
+                "cast them explicitly (e.g. obs.float()) if the values are meant as observations"
+            )
+        batched = obs.dim() == len(self.obs_shape) + 1 and tuple(obs.shape[1:]) == self.obs_shape
+        if not batched and not (not train and tuple(obs.shape) == self.obs_shape):
+            raise ReliabilityInputError(
+                f"{name}: expected a batch of shape (batch, {', '.join(map(str, self.obs_shape))}), got shape {tuple(obs.shape)}"
+            )
+        if train and obs.shape[0] == 0:
+            raise ReliabilityInputError(f"{name}: an update needs a non-empty batch, got shape {tuple(obs.shape)}")
+        if not all_finite(obs):
+            rows = obs.reshape(-1, *self.obs_shape).flatten(1) if obs.numel() else obs.reshape(0, 1)
+            bad = int((~torch.isfinite(rows).all(1)).sum())
+            raise ReliabilityInputError(f"{name}: {bad} of {len(rows)} rows contain NaN or inf; scores are undefined there")
+        return obs
+
     def _to_policy(self, obs: torch.Tensor) -> torch.Tensor:
+        """``obs`` on the policy's device, floating values cast to its floating dtype."""
         p = self._first_param  # the Parameter object stays when the policy moves; its device follows
-        return obs.to(p.device) if p is not None and isinstance(obs, torch.Tensor) and obs.device != p.device else obs
+        if p is None or not isinstance(obs, torch.Tensor):
+            return obs
+        dtype = p.dtype if obs.is_floating_point() and p.is_floating_point() else obs.dtype
+        return obs if obs.device == p.device and obs.dtype == dtype else obs.to(device=p.device, dtype=dtype)
 
     def _run(self, obs: Any) -> tuple[Any, dict[str, torch.Tensor]]:
         if isinstance(obs, torch.Tensor) and obs.is_floating_point() and not all_finite(obs):
@@ -179,7 +235,7 @@ class ReliabilityMonitor(nn.Module):
 
     def _score_features(self, features: Mapping[str, torch.Tensor]) -> MonitorOutput:
         gate = INPUT if self.input_factor and INPUT in self.reliability else None
-        if self.fused:
+        if self.fused and all(f.shape[0] > 0 for f in features.values()):  # empty batches: unfused path
             scores = self._scorer(features, gate)
             if scores is not None:  # None: untrained (exact 0 needs the unfused path) or not fusable
                 return MonitorOutput(None, *scores)
@@ -192,13 +248,19 @@ class ReliabilityMonitor(nn.Module):
         return MonitorOutput(None, _with_both(rel), _with_both(unc))
 
     def score(self, obs: Any) -> MonitorOutput:
-        """Run the policy once on ``obs`` and score every tap from that one pass.
+        """Run the policy once on ``obs``, in eval mode, and score every tap from that one pass.
 
-        :param obs: an observation batch as the policy takes it.
+        The policy runs in eval mode (as in :meth:`update`, and as SB3's ``predict`` does),
+        so dropout does not draw and BatchNorm's running statistics do not move; each
+        module's training flag is restored afterwards. An empty batch gives empty scores.
+
+        :param obs: a ``(batch, *obs_shape)`` floating batch (numpy accepted; one unbatched
+            observation is scored as a batch of one).
         :return: the policy output with reliability (and RND uncertainty) per tap and ``"both"``.
+        :raises ReliabilityInputError: on a non-floating, wrongly shaped or non-finite batch.
         """
-        with torch.no_grad():
-            out, feats = self._run(self._to_policy(torch.as_tensor(obs) if not isinstance(obs, torch.Tensor) else obs))
+        with torch.no_grad(), self._eval_mode():
+            out, feats = self._run(self._to_policy(self._observations(obs)))
             scores = self._score_features(feats)
         scores.output = out
         return scores
@@ -206,27 +268,32 @@ class ReliabilityMonitor(nn.Module):
     # -- training ----------------------------------------------------------------
     def features(self, obs: torch.Tensor) -> dict[str, torch.Tensor]:
         """Tap features of ``obs`` from the policy's current weights (eval mode, no grad)."""
+        obs = self._observations(obs)
         with torch.no_grad(), self._eval_mode():
             return {k: _flatten(v) for k, v in self._run(self._to_policy(obs))[1].items()}
 
+    def irrelevant_like(self, obs: torch.Tensor) -> torch.Tensor:
+        """As many sampler draws as ``obs`` has rows (monitor's generator), on its device and dtype."""
+        return self._draw(obs.shape[0], self.generator).to(device=obs.device, dtype=obs.dtype)
+
     def _training_features(self, obs: Any, irrelevant: Any) -> tuple[dict[str, torch.Tensor], int]:
-        """Tap features of ``[obs; irrelevant]`` in one policy pass, and ``len(obs)``.
+        """Tap features of ``[obs; irrelevant]`` in one policy pass, and ``len(obs)`` (inside :meth:`transaction`).
 
         Like a BatchNorm layer in training mode, this folds the trained observations into
         what is fitted to them: the sampler (:func:`~reliability_wrapper.samplers.observe`)
         and each reliability estimator's running input statistics.
         """
-        obs = torch.as_tensor(obs) if not isinstance(obs, torch.Tensor) else obs
-        if obs.dim() == 0 or obs.shape[0] == 0:
-            raise ReliabilityInputError(f"update needs a non-empty batch of observations, got shape {tuple(obs.shape)}")
+        obs = self._observations(obs, train=True)
+        if irrelevant is not None:
+            irrelevant = self._observations(irrelevant, "irrelevant", train=True).to(device=obs.device, dtype=obs.dtype)
         observe(self.sampler, obs)  # samplers fitted to the trained observations (ShellSampler)
         if irrelevant is None:
-            irrelevant = draw(self.sampler, obs.shape[0], self.generator)
-        irrelevant = irrelevant.to(device=obs.device, dtype=obs.dtype) if obs.is_floating_point() else irrelevant
+            irrelevant = self.irrelevant_like(obs)
         n = obs.shape[0]
         feats = self.features(torch.cat([obs, irrelevant]))
         for tap, est in self.reliability.items():
-            est.observe(feats[tap][:n])  # running statistics of the trained features (no gradient)
+            with _naming(flat_key(RELIABILITY, tap)):
+                est.observe(est._check_train(feats[tap][:n], "trained"))  # running statistics (no gradient)
         return feats, n
 
     def _terms(self, feats: Mapping[str, torch.Tensor], n: int) -> list[tuple[Any, str, str, dict[str, torch.Tensor]]]:
@@ -239,21 +306,24 @@ class ReliabilityMonitor(nn.Module):
                 if packed is not None:
                     terms = packed[(kind, tap)]
                 else:
-                    terms = est.loss(f[:n], f[n:]) if kind == RELIABILITY else est.loss(f[:n])
+                    with _naming(flat_key(kind, tap)):
+                        terms = est.loss(f[:n], f[n:]) if kind == RELIABILITY else est.loss(f[:n])
                 out.append((est, kind, tap, terms))
         return out
 
     def loss(self, obs: torch.Tensor, irrelevant: torch.Tensor | None = None) -> dict[tuple[str, str, str], torch.Tensor]:
         """Every estimator's loss terms on one batch, differentiable in the estimators only.
 
-        Folds ``obs`` into the sampler and the running input statistics first, as :meth:`update`.
+        Folds ``obs`` into the sampler and the running input statistics first, as :meth:`update`
+        (undone if the call fails).
 
         :param obs: trained observations; irrelevant ones as in :meth:`update`.
         :return: ``{(term, kind, tap): tensor}`` (:func:`~reliability_wrapper.keys.term_key`
             joins a key with ``"/"``); ``("loss", kind, tap)`` is what each estimator minimises.
         """
-        feats, n = self._training_features(obs, irrelevant)
-        return {(term, kind, tap): v for _, kind, tap, terms in self._terms(feats, n) for term, v in terms.items()}
+        with self.transaction():
+            feats, n = self._training_features(obs, irrelevant)
+            return {(term, kind, tap): v for _, kind, tap, terms in self._terms(feats, n) for term, v in terms.items()}
 
     def update(self, obs: torch.Tensor, irrelevant: torch.Tensor | None = None) -> dict[str, float]:
         """One update of every estimator from a batch of trained observations.
@@ -261,14 +331,45 @@ class ReliabilityMonitor(nn.Module):
         Trained features come from ``obs``, irrelevant ones from as many sampler draws
         (or ``irrelevant``) passed through the same policy, in one forward pass; every
         estimator then takes one optimiser step on its :meth:`loss`, all from one backward
-        pass (:func:`~reliability_wrapper._pair.train_step`).
+        pass (:func:`~reliability_wrapper._pair.train_step`, the guarded step of every path).
 
+        All or nothing (:meth:`transaction`): if one estimator refuses its step (a batch
+        whose values overflow its networks), every estimator, the sampler's fitted
+        statistics and the generator are restored, and the error names the tap.
+
+        :param obs: ``(batch, *obs_shape)`` floating observations the policy was trained on.
+        :param irrelevant: ``(m, *obs_shape)`` irrelevant observations; default ``batch`` sampler draws.
         :return: ``{"<term>/reliability/<tap>": float, "loss/rnd/<tap>": float}`` (:mod:`reliability_wrapper.keys`).
+        :raises ReliabilityInputError: on a bad batch (:class:`~reliability_wrapper.ReliabilityUpdateError`
+            when a step was refused); the estimators are then unchanged.
         """
-        feats, n = self._training_features(obs, irrelevant)
-        steps = self._terms(feats, n)
-        values = train_step([(est, terms) for est, _, _, terms in steps])
+        with self.transaction():
+            feats, n = self._training_features(obs, irrelevant)
+            steps = self._terms(feats, n)
+            values = train_step([(est, terms) for est, _, _, terms in steps], [flat_key(k, t) for _, k, t, _ in steps])
         return {term_key(term, kind, tap): v for (_, kind, tap, _), vals in zip(steps, values) for term, v in vals.items()}
+
+    @contextlib.contextmanager
+    def transaction(self) -> Iterator[None]:
+        """Undo everything an update changed if the block fails.
+
+        Restored on any error inside the block: every estimator, exactly as on entry
+        (:func:`~reliability_wrapper._pair.restoring`), the statistics a sampler with an
+        ``observe`` method fitted (its attributes, deep-copied on entry), and the
+        generator of the irrelevant draws.
+        """
+        fitted = callable(getattr(self.sampler, "observe", None)) and hasattr(self.sampler, "__dict__")
+        sampler_state = copy.deepcopy(vars(self.sampler)) if fitted else None
+        generator_state = self.generator.get_state()
+        try:
+            with restoring([*self.reliability.values(), *self.rnd.values()]):
+                yield
+        except BaseException:
+            if sampler_state is not None:
+                vars(self.sampler).clear()
+                vars(self.sampler).update(sampler_state)
+            self.generator.set_state(generator_state)
+            raise
 
     def config_dict(self) -> dict[str, Any]:
         """What a checkpoint manifest records about this monitor."""

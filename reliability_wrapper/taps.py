@@ -7,6 +7,8 @@ own training passes and target-network passes run through it untouched.
 
 from __future__ import annotations
 
+import copy
+import weakref
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -86,13 +88,38 @@ class Tap:
     def attach(self) -> None:
         if self._handle is not None:
             return
+        hook = _Hook(self)
         if self.spec.point == "input":
-            self._handle = self.spec.module.register_forward_pre_hook(self._pre_hook, with_kwargs=True)
+            self._handle = self.spec.module.register_forward_pre_hook(hook, with_kwargs=True)
         else:
-            self._handle = self.spec.module.register_forward_hook(self._post_hook)
+            self._handle = self.spec.module.register_forward_hook(hook)
+        # The module holds the hook, the hook only a weak reference to this tap: when the
+        # tap (its monitor) is garbage-collected without detach(), the hook goes with it.
+        self._finalizer = weakref.finalize(self, self._handle.remove)
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        state.pop("_finalizer", None)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        """Unpickled with its module: the hook is live again, and goes when this tap does."""
+        self.__dict__.update(state)
+        if self._handle is not None:
+            self._finalizer = weakref.finalize(self, self._handle.remove)
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> Tap:
+        """A copy on the copied module (a copied monitor watches its copied policy), attached if this one is."""
+        new = Tap(self.name, copy.deepcopy(self.spec, memo))
+        memo[id(self)] = new
+        new.calls, new.captures = self.calls, self.captures
+        if self._handle is not None:
+            new.attach()
+        return new
 
     def detach(self) -> None:
         if self._handle is not None:
+            self._finalizer.detach()
             self._handle.remove()
             self._handle = None
 
@@ -140,6 +167,52 @@ class Tap:
             elif changed:
                 self.copy, value = True, None  # what was read is lost: the capture fails
         return value
+
+
+class _Hook:
+    """The callable registered on the module: forwards to its tap while the tap lives.
+
+    It holds the tap weakly, so a dropped monitor's hooks cannot keep it alive, and it is
+    inert (does nothing) once the tap is gone or detached. ``copy.deepcopy`` of the watched
+    policy gives an inert hook that removes itself on its first call, and a policy pickled
+    alone loses its hooks when unpickled: a copy never carries a live tap of the original.
+    (A deep-copied or pickled *monitor* watches its copied policy: see :meth:`Tap.__deepcopy__`.)
+    """
+
+    __slots__ = ("__weakref__", "tap")
+
+    def __init__(self, tap: Tap | None) -> None:
+        self.tap = weakref.ref(tap) if tap is not None else None
+
+    def __call__(self, module: nn.Module, *args: Any) -> None:
+        tap = self.tap() if self.tap is not None else None
+        if tap is None or tap._handle is None:
+            _remove_hook(module, self)
+            return
+        if tap.spec.point == "input":
+            tap._pre_hook(module, *args)
+        else:
+            tap._post_hook(module, *args)
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> _Hook:
+        return _Hook(None)
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        # Pickled with its tap (as a bound method would be): live again if the tap is unpickled
+        # into something that keeps it (a pickled monitor); otherwise the tap is collected and
+        # the hook removed, so a policy pickled alone carries no live hook.
+        tap = self.tap() if self.tap is not None else None
+        return (_Hook, (tap if tap is not None and tap._handle is not None else None,))
+
+
+def _remove_hook(module: nn.Module, hook: _Hook) -> None:
+    """Drop an inert hook from ``module``'s hook tables (torch iterates over a copy of them)."""
+    for table in ("_forward_pre_hooks", "_forward_hooks"):
+        hooks = getattr(module, table, {})
+        for key in [k for k, h in hooks.items() if h is hook]:
+            del hooks[key]
+            for extra in ("_forward_pre_hooks_with_kwargs", "_forward_hooks_with_kwargs", "_forward_hooks_always_called"):
+                getattr(module, extra, {}).pop(key, None)
 
 
 class TapSet:

@@ -37,6 +37,7 @@ except ImportError as exc:  # pragma: no cover - exercised only without TorchRL
         "reliability_wrapper.integrations.torchrl needs torchrl and tensordict: pip install 'reliability-wrapper[torchrl]'"
     ) from exc
 
+from .._validation import ReliabilityInputError
 from ..keys import BOTH, LOSS, RELIABILITY, RND, flat_key, nested_key, term_key
 from ..monitor import ReliabilityMonitor
 from ..samplers import ShellSampler
@@ -208,7 +209,10 @@ class ReliabilityLoss(LossModule):
         if obs is None:
             keys = list(tensordict.keys(True))
             raise KeyError(f"no {self.observation_key!r} in the sample (keys: {keys}); pass observation_key=")
-        return obs.reshape(-1, *obs.shape[tensordict.batch_dims:])
+        obs = obs.reshape(-1, *obs.shape[tensordict.batch_dims:])
+        if obs.shape[0] == 0:
+            raise ReliabilityInputError(f"{self.observation_key!r}: an update needs a non-empty replay sample, got an empty one")
+        return obs
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Loss terms of one replay batch (:meth:`ReliabilityMonitor.loss`, packed when the monitor is fused).
@@ -289,7 +293,7 @@ class ReliabilitySwitchModule(TensorDictModuleBase):
             runs.append(td)
             outputs.append(scores)
         values = self.criterion(outputs)
-        index = choose(values)
+        index = choose(values, (flat.shape[0], len(self.policies)))
         rows = torch.arange(flat.shape[0], device=index.device)
         for key in self.copy_keys:
             stacked = torch.stack([td.get(key) for td in runs])  # (N, batch, ...)
