@@ -318,6 +318,31 @@ def training(cfg: Config, policy: nn.Sequential, sizes: dict[str, Any], states: 
     return {"batch": cfg.train_batch, "updates_per_s": {k: 1.0 / v for k, v in med.items()}}
 
 
+def op_counts(cfg: Config, policy: nn.Sequential, sizes: dict[str, Any], states: torch.Tensor) -> dict[str, int]:
+    """Top-level torch operations dispatched per call: what bounds small batches, and the same on any load."""
+    from torch.profiler import ProfilerActivity, profile
+
+    def count(fn: Callable[[], Any]) -> int:
+        fn(), fn()
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            fn()
+        return sum(1 for e in prof.events() if e.name.startswith("aten::") and e.cpu_parent is None)
+
+    out = {"policy, batch 1": count(lambda: policy(states[:1]))}
+    for rnd in (False, True):
+        mon = make_monitor(copy.deepcopy(policy), rnd=rnd, sizes=sizes, seed=cfg.seed)
+        for _ in range(3):
+            mon.update(states[: cfg.train_batch])
+        kind = "reliability+rnd" if rnd else "reliability"
+        for fused in (True, False):
+            mon.fused = fused
+            how = "packed" if fused else "unfused"
+            out[f"{kind} score {how}, batch 1"] = count(lambda: mon.score(states[:1]))
+            out[f"{kind} monitor.update {how}, batch {cfg.train_batch}"] = count(lambda: mon.update(states[: cfg.train_batch]))
+        mon.detach()
+    return out
+
+
 def auroc_by_size(cfg: Config, policy: nn.Sequential, train: torch.Tensor) -> list[dict[str, Any]]:
     """AUROC (held-out trained-region states vs consistent states outside the arena) per estimator size."""
     from reliability_wrapper.metrics import auroc
@@ -367,6 +392,7 @@ def render(res: dict[str, Any]) -> str:
         lines.append(f"{n:26s} {at[(n, batches[0])]['mac_floor']:8.2f}x {cells} {at[(n, batches[0])]['extra_param_bytes'] / 1024:15.1f}")
     lines += [""] + [f"{r['variant']:30s} B=1 {r['median_us']:9.1f} us  {r['ratio']:5.2f}x of sb3 predict" for r in res["sb3"]]
     lines += [""] + [f"training B={res['training']['batch']}: {k:24s} {v:8.1f} updates/s" for k, v in res["training"]["updates_per_s"].items()]
+    lines += [""] + [f"torch operations per call: {k:44s} {v:5d}" for k, v in res["op_counts"].items()]
     lines += ["", f"{'estimator size':18s} {'MAC floor':>9s} " + " ".join(f"{'AUROC ' + k:>16s}" for k in res["auroc"][0]["auroc"])]
     for r in res["auroc"]:
         lines.append(f"{str(tuple(r['hidden'])) + ' out ' + str(r['out_features']):18s} {r['mac_floor']:8.2f}x " + " ".join(f"{v:16.3f}" for v in r["auroc"].values()))
@@ -384,13 +410,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     policy = behaviour_cloned(cfg.net_arch, states.numpy(), 50 if cfg.quick else 1000, cfg.seed)
     auroc_rows, rows = auroc_by_size(cfg, policy, states), scoring_table(cfg, policy, sizes, states)
     sb3, train = sb3_rows(cfg, sizes, states), training(cfg, policy, sizes, states)
+    ops = op_counts(cfg, policy, sizes, states)
     floor = next(r["mac_floor"] for r in rows if r["variant"] == "reliability fused")
     res = {
         "config": asdict(cfg),
         "machine": {"platform": platform.platform(), "processor": platform.processor(), "torch": torch.__version__, "threads": torch.get_num_threads()},
         "policy": {"net_arch": list(cfg.net_arch), "obs_dim": 20, "n_actions": 9, "macs_per_row": linear_macs(policy)},
         "estimator_sizes": {"hidden": list(sizes["hidden"]), "out_features": sizes["out_features"]},
-        "rows": rows, "sb3": sb3, "training": train, "auroc": auroc_rows,
+        "rows": rows, "sb3": sb3, "training": train, "auroc": auroc_rows, "op_counts": ops,
         "targets": targets(rows, sb3, floor),
         "peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
         "seconds": time.perf_counter() - start,

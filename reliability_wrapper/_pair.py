@@ -71,6 +71,14 @@ class _Snapshot:
         est.optimizer.zero_grad(set_to_none=True)
 
 
+class _Watch:
+    """What :func:`train_step` checks after a step, without copies (the caller restores)."""
+
+    def __init__(self, est: PairEstimator) -> None:
+        self.params = [p for g in est.optimizer.param_groups for p in g["params"]]
+        self.buffers = list(est.buffers())
+
+
 @contextlib.contextmanager
 def restoring(estimators: Iterable[PairEstimator]) -> Iterator[None]:
     """The estimators exactly as at entry (weights, optimiser state, buffers) if the block raises.
@@ -116,7 +124,9 @@ def _step(est: PairEstimator, terms: dict[str, torch.Tensor], snap: _Snapshot) -
     return _steps([(est, terms)], [snap], [f"{type(est).__name__}.{est.trained_name}"])[0]
 
 
-def train_step(steps: Sequence[tuple[PairEstimator, Mapping[str, torch.Tensor]]], names: Sequence[str] | None = None) -> list[dict[str, float]]:
+def train_step(
+    steps: Sequence[tuple[PairEstimator, Mapping[str, torch.Tensor]]], names: Sequence[str] | None = None, *, restore: bool = True
+) -> list[dict[str, float]]:
     """One guarded optimiser step of several estimators on their own losses, in one backward pass.
 
     Each estimator's ``terms["loss"]`` depends on its own trained network only, so the
@@ -128,20 +138,23 @@ def train_step(steps: Sequence[tuple[PairEstimator, Mapping[str, torch.Tensor]]]
     :param steps: ``(estimator, terms)`` pairs; ``terms`` holds a differentiable ``"loss"``
         and any other scalars to report.
     :param names: how errors name each estimator (default its class and trained network).
+    :param restore: restore the estimators on a refusal; ``False`` inside a block that
+        restores them itself (:func:`restoring`, :meth:`ReliabilityMonitor.transaction`).
     :return: per estimator, its terms as floats (read with one device synchronisation).
     :raises ReliabilityUpdateError: on a refused step; every estimator is then unchanged.
     """
-    snaps = [_Snapshot(est) for est, _ in steps]
+    snaps = [_Snapshot(est) if restore else _Watch(est) for est, _ in steps]
     names = list(names) if names is not None else [f"{type(est).__name__}.{est.trained_name}" for est, _ in steps]
     try:
         return _steps(steps, snaps, names)
     except BaseException:
-        for snap in reversed(snaps):
-            snap.restore()
+        if restore:
+            for snap in reversed(snaps):
+                snap.restore()
         raise
 
 
-def _steps(steps: Sequence[tuple[PairEstimator, Mapping[str, torch.Tensor]]], snaps: list[_Snapshot], names: list[str]) -> list[dict[str, float]]:
+def _steps(steps: Sequence[tuple[PairEstimator, Mapping[str, torch.Tensor]]], snaps: Sequence[_Snapshot | _Watch], names: list[str]) -> list[dict[str, float]]:
     flat = torch.stack([v.detach().reshape(()).double() for _, terms in steps for v in terms.values()]).tolist()
     values, i = [], 0
     for _, terms in steps:
@@ -166,7 +179,7 @@ def _steps(steps: Sequence[tuple[PairEstimator, Mapping[str, torch.Tensor]]], sn
             raise ReliabilityUpdateError(f"{name}: the optimiser step failed ({exc}); {unchanged}; {hint}") from exc
     # One check after the step covers non-finite gradients too (they make the step non-finite);
     # the first moment stays finite whenever gradients, weights and second moments are.
-    def watched(est: PairEstimator, snap: _Snapshot) -> list[torch.Tensor]:
+    def watched(est: PairEstimator, snap: _Snapshot | _Watch) -> list[torch.Tensor]:
         state = [st["exp_avg_sq"] for p in snap.params if "exp_avg_sq" in (st := est.optimizer.state.get(p, {}))]
         return [*snap.params, *state, *snap.buffers]
 

@@ -346,7 +346,7 @@ class ReliabilityMonitor(nn.Module):
         with self.transaction():
             feats, n = self._training_features(obs, irrelevant)
             steps = self._terms(feats, n)
-            values = train_step([(est, terms) for est, _, _, terms in steps], [flat_key(k, t) for _, k, t, _ in steps])
+            values = train_step([(est, terms) for est, _, _, terms in steps], [flat_key(k, t) for _, k, t, _ in steps], restore=False)
         return {term_key(term, kind, tap): v for (_, kind, tap, _), vals in zip(steps, values) for term, v in vals.items()}
 
     @contextlib.contextmanager
