@@ -164,7 +164,7 @@ def test_callback_skips_refused_updates_counts_and_warns_and_the_agent_learns_as
     cb = r.callback(batch_size=16, train_freq=8)
     with pytest.warns(RuntimeWarning, match="ReliabilityCallback skipped an update"):
         model.learn(128, callback=cb)
-    assert cb.skipped == 128 // (8 * 2) and cb.updates == 0
+    assert cb.skipped == 128 // 8 and cb.updates == 0  # train_freq counts timesteps, over both envs
     assert all(torch.equal(v, r.monitor.state_dict()[k]) for k, v in before.items())
     for key, value in plain.policy.state_dict().items():
         assert torch.equal(value, model.policy.state_dict()[key]), key
