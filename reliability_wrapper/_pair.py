@@ -1,7 +1,9 @@
 """Plumbing shared by the two-network estimators: checks, device, and the one guarded optimiser step.
 
 Every training path (:meth:`PairEstimator._step`, :func:`~reliability_wrapper.fused.fused_update`,
-the TorchRL loss) ends in :func:`guarded_update` (or :func:`guarded_step`), which guarantees
+:meth:`ReliabilityMonitor.update` fused or not, and through it the SB3 callback and the
+TorchRL loss) ends in :func:`train_step` (several estimators, one backward pass) or
+:func:`guarded_update` (one estimator), one implementation, which guarantees
 that an update never leaves weights, optimiser state or buffers non-finite: a non-finite
 loss, non-finite gradients, or non-finite weights, Adam moments or running statistics after
 the step restore the estimator exactly as it was before the call (weights, optimiser state,
@@ -16,7 +18,7 @@ from __future__ import annotations
 import contextlib
 import contextvars
 import math
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from typing import Any
 
 import torch
@@ -98,6 +100,14 @@ class _Snapshot:
         est.optimizer.zero_grad(set_to_none=True)
 
 
+class _Watch:
+    """What :func:`train_step` checks after a step, without copies (the caller restores)."""
+
+    def __init__(self, est: PairEstimator) -> None:
+        self.params = [p for g in est.optimizer.param_groups for p in g["params"]]
+        self.buffers = list(est.buffers())
+
+
 @contextlib.contextmanager
 def restoring(estimators: Iterable[PairEstimator]) -> Iterator[None]:
     """The estimators exactly as at entry (weights, optimiser state, buffers) if the block raises.
@@ -146,33 +156,81 @@ def guarded_step(est: PairEstimator, terms: dict[str, torch.Tensor]) -> dict[str
 
 
 def _step(est: PairEstimator, terms: dict[str, torch.Tensor], snap: _Snapshot) -> dict[str, float]:
-    values = {k: float(v.detach()) for k, v in terms.items()}
-    what = f"{type(est).__name__}.{est.trained_name}"
+    return _steps([(est, terms)], [snap], [f"{type(est).__name__}.{est.trained_name}"])[0]
+
+
+def train_step(
+    steps: Sequence[tuple[PairEstimator, Mapping[str, torch.Tensor]]], names: Sequence[str] | None = None, *, restore: bool = True
+) -> list[dict[str, float]]:
+    """One guarded optimiser step of several estimators on their own losses, in one backward pass.
+
+    Each estimator's ``terms["loss"]`` depends on its own trained network only, so the
+    gradient of their sum is every estimator's own gradient; then each estimator's own
+    optimiser steps and its ``updates_`` grows by one. All or nothing: if any loss, gradient,
+    weight, Adam moment or buffer would be non-finite, every estimator is restored exactly
+    as it was and :class:`~reliability_wrapper.ReliabilityUpdateError` names the one at fault.
+
+    :param steps: ``(estimator, terms)`` pairs; ``terms`` holds a differentiable ``"loss"``
+        and any other scalars to report.
+    :param names: how errors name each estimator (default its class and trained network).
+    :param restore: restore the estimators on a refusal; ``False`` inside a block that
+        restores them itself (:func:`restoring`, :meth:`ReliabilityMonitor.transaction`).
+    :return: per estimator, its terms as floats (read with one device synchronisation).
+    :raises ReliabilityUpdateError: on a refused step; every estimator is then unchanged.
+    """
+    snaps = [_Snapshot(est) if restore else _Watch(est) for est, _ in steps]
+    names = list(names) if names is not None else [f"{type(est).__name__}.{est.trained_name}" for est, _ in steps]
+    try:
+        return _steps(steps, snaps, names)
+    except BaseException:
+        if restore:
+            for snap in reversed(snaps):
+                snap.restore()
+        raise
+
+
+def _steps(steps: Sequence[tuple[PairEstimator, Mapping[str, torch.Tensor]]], snaps: Sequence[_Snapshot | _Watch], names: list[str]) -> list[dict[str, float]]:
+    flat = torch.stack([v.detach().reshape(()).double() for _, terms in steps for v in terms.values()]).tolist()
+    values, i = [], 0
+    for _, terms in steps:
+        values.append(dict(zip(terms, flat[i : i + len(terms)])))
+        i += len(terms)
     hint = "scale or clip the observations/features (e.g. VecNormalize), or lower lr"
     unchanged = "update refused, weights, optimiser state and statistics unchanged"
-    if not math.isfinite(values["loss"]):
-        raise ReliabilityUpdateError(
-            f"{what}: the loss is {values['loss']} on this batch (its values overflow the network); {unchanged}; {hint}"
-        )
-    est.optimizer.zero_grad(set_to_none=True)
-    terms["loss"].backward()
-    try:
-        est.optimizer.step()
-    except RuntimeError as exc:  # e.g. a step size that overflows the parameters' dtype
-        raise ReliabilityUpdateError(f"{what}: the optimiser step failed ({exc}); {unchanged}; {hint}") from exc
+    for name, vals in zip(names, values):
+        if not math.isfinite(vals["loss"]):
+            raise ReliabilityUpdateError(
+                f"{name}: the loss is {vals['loss']} on this batch (its values overflow the network); {unchanged}; {hint}"
+            )
+    ests = [est for est, _ in steps]
+    for est in ests:
+        est.optimizer.zero_grad(set_to_none=True)
+    losses = [terms["loss"] for _, terms in steps]
+    (losses[0] if len(losses) == 1 else torch.stack(losses).sum()).backward()
+    for est, name in zip(ests, names):
+        try:
+            est.optimizer.step()
+        except RuntimeError as exc:  # e.g. a step size that overflows the parameters' dtype
+            raise ReliabilityUpdateError(f"{name}: the optimiser step failed ({exc}); {unchanged}; {hint}") from exc
     # One check after the step covers non-finite gradients too (they make the step non-finite);
     # the first moment stays finite whenever gradients, weights and second moments are.
-    state = [st["exp_avg_sq"] for p in snap.params if "exp_avg_sq" in (st := est.optimizer.state.get(p, {}))]
-    if not _finite([*snap.params, *state, *snap.buffers]):
-        grads_ok = _finite([p.grad for p in snap.params if p.grad is not None])
-        if not grads_ok:
-            cause = "non-finite gradients on this batch"
-        elif not _finite(snap.buffers):
-            cause = "the batch would make the running statistics non-finite"
-        else:
-            cause = "the optimiser step would make weights or Adam moments non-finite"
-        raise ReliabilityUpdateError(f"{what}: {cause} (loss {values['loss']}); {unchanged}; {hint}")
-    est.updates_ += 1
+    def watched(est: PairEstimator, snap: _Snapshot | _Watch) -> list[torch.Tensor]:
+        state = [st["exp_avg_sq"] for p in snap.params if "exp_avg_sq" in (st := est.optimizer.state.get(p, {}))]
+        return [*snap.params, *state, *snap.buffers]
+
+    if not _finite([t for est, snap in zip(ests, snaps) for t in watched(est, snap)]):
+        for est, snap, name, vals in zip(ests, snaps, names, values):
+            if _finite(watched(est, snap)):
+                continue
+            if not _finite([p.grad for p in snap.params if p.grad is not None]):
+                cause = "non-finite gradients on this batch"
+            elif not _finite(snap.buffers):
+                cause = "the batch would make the running statistics non-finite"
+            else:
+                cause = "the optimiser step would make weights or Adam moments non-finite"
+            raise ReliabilityUpdateError(f"{name}: {cause} (loss {vals['loss']}); {unchanged}; {hint}")
+    for est in ests:
+        est.updates_ += 1
     return values
 
 
@@ -190,7 +248,7 @@ class PairEstimator(nn.Module):
         first_parameter(trained, self.trained_name)
         self.in_features = in_features
         self.register_buffer("updates_", torch.zeros((), dtype=torch.int64))
-        self.optimizer = torch.optim.Adam(trained.parameters(), lr=lr)
+        self.optimizer = torch.optim.Adam(trained.parameters(), lr=lr, fused=True)  # one kernel per step
 
     @property
     def device(self) -> torch.device:

@@ -17,13 +17,13 @@ from torch import nn
 
 from ._validation import ReliabilityInputError
 from .estimator import ReliabilityEstimator
-from .keys import BOTH, INPUT, LOSS, RELIABILITY, RND, flat_key, term_key
-from .fused import FusedScorer, all_finite, fused_update
+from .keys import BOTH, INPUT, RELIABILITY, RND, flat_key, term_key
+from ._pair import restoring, train_step
+from .fused import PackedEstimators, all_finite
 from .rnd import RNDEstimator
-from ._pair import restoring
 from .samplers import as_sampler, draw, observe
 from .types import SamplerLike
-from .taps import TapSet, TapSpec, input_of
+from .taps import TapModifiedError, TapSet, TapSpec, input_of
 
 
 
@@ -84,9 +84,10 @@ class ReliabilityMonitor(nn.Module):
     :param rnd_kwargs: keyword arguments of every :class:`RNDEstimator`.
     :param example: an observation batch used once to read the feature sizes; default two sampler draws.
     :param seed: seeds the estimators (``seed + i``) and the sampler's generator.
-    :param fused: score all estimators in stacked passes and train each reliability estimator
-        in one pass over trained + irrelevant rows (:mod:`~reliability_wrapper.fused`); the
-        unfused path is the reference implementation. A plain attribute: set it to switch.
+    :param fused: score and train all estimators as packed block-structured networks
+        (:mod:`~reliability_wrapper.fused`: a few large matrix products for every pair and
+        one backward pass); the unfused path is the reference implementation. A plain
+        attribute: set it to switch.
 
     Every tap's reliability is also multiplied by the ``"input"`` tap's far-state factor
     (:mod:`~reliability_wrapper.standardizer`), when there is an ``"input"`` tap: a state
@@ -120,6 +121,7 @@ class ReliabilityMonitor(nn.Module):
         self.sampler = as_sampler(sampler)
         self.seed = int(seed)
         self.generator = torch.Generator().manual_seed(self.seed)
+        object.__setattr__(self, "_first_param", next(policy.parameters(), None))
         self.taps = TapSet(taps if taps is not None else {"input": input_of(policy)}).attach()
         try:
             probe = example if example is not None else self._draw(2, torch.Generator().manual_seed(self.seed))
@@ -142,18 +144,19 @@ class ReliabilityMonitor(nn.Module):
         self.to(feats[next(iter(feats))].device)
         self.fused = bool(fused)
         self.input_factor = True
-        self._scorer = FusedScorer(self.reliability, self.rnd)
+        self._scorer = PackedEstimators(self.reliability, self.rnd)
 
     # -- plumbing ----------------------------------------------------------------
     @contextlib.contextmanager
     def _eval_mode(self) -> Iterator[None]:
-        was = [(m, m.training) for m in self.policy.modules()]
-        self.policy.eval()
+        training = [m for m in self.policy.modules() if m.training]  # usually none while an agent collects
+        for m in training:
+            m.__dict__["training"] = False  # what eval() sets, without nn.Module.__setattr__'s lookups
         try:
             yield
         finally:
-            for m, mode in was:
-                m.training = mode
+            for m in training:
+                m.__dict__["training"] = True
 
     def _draw(self, n: int, generator: torch.Generator) -> torch.Tensor:
         """``n`` sampler draws, checked: a sampler's NaN is the sampler's fault, not the caller's."""
@@ -196,33 +199,41 @@ class ReliabilityMonitor(nn.Module):
 
     def _to_policy(self, obs: torch.Tensor) -> torch.Tensor:
         """``obs`` on the policy's device, floating values cast to its floating dtype."""
-        p = next(self.policy.parameters(), None)
+        p = self._first_param  # the Parameter object stays when the policy moves; its device follows
         if p is None or not isinstance(obs, torch.Tensor):
             return obs
         dtype = p.dtype if obs.is_floating_point() and p.is_floating_point() else obs.dtype
-        return obs.to(device=p.device, dtype=dtype)
+        return obs if obs.device == p.device and obs.dtype == dtype else obs.to(device=p.device, dtype=dtype)
 
     def _run(self, obs: Any) -> tuple[Any, dict[str, torch.Tensor]]:
         if isinstance(obs, torch.Tensor) and obs.is_floating_point() and not all_finite(obs):
             raise ReliabilityInputError("observations contain NaN or inf; scores are undefined there")
-        with self.taps.capture() as feats:
-            out = self._forward(obs)
+        try:
+            with self.taps.capture() as feats:
+                out = self._forward(obs)
+        except TapModifiedError:  # the policy changes a tapped tensor in place: the tap copies now
+            with self.taps.capture() as feats:
+                out = self._forward(obs)
         return out, feats
 
-    @contextlib.contextmanager
-    def capture(self) -> Iterator[dict[str, torch.Tensor]]:
-        """Arm the taps around a forward pass run elsewhere (e.g. ``model.predict``)."""
-        with self.taps.capture() as feats:
-            yield feats
+    def capture(self) -> Any:
+        """Arm the taps around a forward pass run elsewhere (e.g. ``model.predict``): a context
+        manager yielding ``{tap: features}``, filled when the block ends (:meth:`TapSet.capture`)."""
+        return self.taps.capture()
 
     def detach(self) -> None:
         """Remove every hook from the policy."""
         self.taps.detach()
 
     # -- scoring -----------------------------------------------------------------
-    @torch.no_grad()
     def score_features(self, features: Mapping[str, torch.Tensor]) -> MonitorOutput:
         """Scores of captured features (see :meth:`capture`); ``output`` is ``None``."""
+        if not torch.is_grad_enabled():
+            return self._score_features(features)
+        with torch.no_grad():
+            return self._score_features(features)
+
+    def _score_features(self, features: Mapping[str, torch.Tensor]) -> MonitorOutput:
         gate = INPUT if self.input_factor and INPUT in self.reliability else None
         if self.fused and all(f.shape[0] > 0 for f in features.values()):  # empty batches: unfused path
             scores = self._scorer(features, gate)
@@ -250,7 +261,7 @@ class ReliabilityMonitor(nn.Module):
         """
         with torch.no_grad(), self._eval_mode():
             out, feats = self._run(self._to_policy(self._observations(obs)))
-        scores = self.score_features(feats)
+            scores = self._score_features(feats)
         scores.output = out
         return scores
 
@@ -265,16 +276,66 @@ class ReliabilityMonitor(nn.Module):
         """As many sampler draws as ``obs`` has rows (monitor's generator), on its device and dtype."""
         return self._draw(obs.shape[0], self.generator).to(device=obs.device, dtype=obs.dtype)
 
+    def _training_features(self, obs: Any, irrelevant: Any) -> tuple[dict[str, torch.Tensor], int]:
+        """Tap features of ``[obs; irrelevant]`` in one policy pass, and ``len(obs)`` (inside :meth:`transaction`).
+
+        Like a BatchNorm layer in training mode, this folds the trained observations into
+        what is fitted to them: the sampler (:func:`~reliability_wrapper.samplers.observe`)
+        and each reliability estimator's running input statistics.
+        """
+        obs = self._observations(obs, train=True)
+        if irrelevant is not None:
+            irrelevant = self._observations(irrelevant, "irrelevant", train=True).to(device=obs.device, dtype=obs.dtype)
+        observe(self.sampler, obs)  # samplers fitted to the trained observations (ShellSampler)
+        if irrelevant is None:
+            irrelevant = self.irrelevant_like(obs)
+        n = obs.shape[0]
+        feats = self.features(torch.cat([obs, irrelevant]))
+        for tap, est in self.reliability.items():
+            with _naming(flat_key(RELIABILITY, tap)):
+                est.observe(est._check_train(feats[tap][:n], "trained"))  # running statistics (no gradient)
+        return feats, n
+
+    def _terms(self, feats: Mapping[str, torch.Tensor], n: int) -> list[tuple[Any, str, str, dict[str, torch.Tensor]]]:
+        """``(estimator, kind, tap, differentiable terms)`` of every estimator, packed when ``fused``."""
+        packed = self._scorer.loss(feats, n) if self.fused else None
+        out = []
+        for kind, ests in ((RELIABILITY, self.reliability), (RND, self.rnd)):
+            for tap, est in ests.items():
+                f = feats[tap]
+                if packed is not None:
+                    terms = packed[(kind, tap)]
+                else:
+                    with _naming(flat_key(kind, tap)):
+                        terms = est.loss(f[:n], f[n:]) if kind == RELIABILITY else est.loss(f[:n])
+                out.append((est, kind, tap, terms))
+        return out
+
+    def loss(self, obs: torch.Tensor, irrelevant: torch.Tensor | None = None) -> dict[tuple[str, str, str], torch.Tensor]:
+        """Every estimator's loss terms on one batch, differentiable in the estimators only.
+
+        Folds ``obs`` into the sampler and the running input statistics first, as :meth:`update`
+        (undone if the call fails).
+
+        :param obs: trained observations; irrelevant ones as in :meth:`update`.
+        :return: ``{(term, kind, tap): tensor}`` (:func:`~reliability_wrapper.keys.term_key`
+            joins a key with ``"/"``); ``("loss", kind, tap)`` is what each estimator minimises.
+        """
+        with self.transaction():
+            feats, n = self._training_features(obs, irrelevant)
+            return {(term, kind, tap): v for _, kind, tap, terms in self._terms(feats, n) for term, v in terms.items()}
+
     def update(self, obs: torch.Tensor, irrelevant: torch.Tensor | None = None) -> dict[str, float]:
         """One update of every estimator from a batch of trained observations.
 
         Trained features come from ``obs``, irrelevant ones from as many sampler draws
-        (or ``irrelevant``) passed through the same policy, in one forward pass.
+        (or ``irrelevant``) passed through the same policy, in one forward pass; every
+        estimator then takes one optimiser step on its :meth:`loss`, all from one backward
+        pass (:func:`~reliability_wrapper._pair.train_step`, the guarded step of every path).
 
         All or nothing (:meth:`transaction`): if one estimator refuses its step (a batch
-        whose values overflow its networks, see :func:`~reliability_wrapper._pair.guarded_update`),
-        the steps the others took in this call, the sampler's fitted statistics and the
-        generator are restored, and the error names the tap.
+        whose values overflow its networks), every estimator, the sampler's fitted
+        statistics and the generator are restored, and the error names the tap.
 
         :param obs: ``(batch, *obs_shape)`` floating observations the policy was trained on.
         :param irrelevant: ``(m, *obs_shape)`` irrelevant observations; default ``batch`` sampler draws.
@@ -282,26 +343,11 @@ class ReliabilityMonitor(nn.Module):
         :raises ReliabilityInputError: on a bad batch (:class:`~reliability_wrapper.ReliabilityUpdateError`
             when a step was refused); the estimators are then unchanged.
         """
-        obs = self._observations(obs, train=True)
-        if irrelevant is not None:
-            irrelevant = self._observations(irrelevant, "irrelevant", train=True).to(device=obs.device, dtype=obs.dtype)
-        n = obs.shape[0]
-        logs: dict[str, float] = {}
         with self.transaction():
-            observe(self.sampler, obs)  # samplers fitted to the trained observations (ShellSampler)
-            if irrelevant is None:
-                irrelevant = self.irrelevant_like(obs)
-            feats = self.features(torch.cat([obs, irrelevant]))
-            for name, est in self.reliability.items():
-                f = feats[name]
-                with _naming(flat_key(RELIABILITY, name)):
-                    terms = fused_update(est, f[:n], f[n:]) if self.fused else est.update(f[:n], f[n:])
-                for term, value in terms.items():
-                    logs[term_key(term, RELIABILITY, name)] = value
-            for name, est in self.rnd.items():
-                with _naming(flat_key(RND, name)):
-                    logs[term_key(LOSS, RND, name)] = est.update(feats[name][:n])["loss"]
-        return logs
+            feats, n = self._training_features(obs, irrelevant)
+            steps = self._terms(feats, n)
+            values = train_step([(est, terms) for est, _, _, terms in steps], [flat_key(k, t) for _, k, t, _ in steps], restore=False)
+        return {term_key(term, kind, tap): v for (_, kind, tap, _), vals in zip(steps, values) for term, v in vals.items()}
 
     @contextlib.contextmanager
     def transaction(self) -> Iterator[None]:

@@ -10,7 +10,7 @@ from torch import nn
 
 from reliability_wrapper import BoxSampler, ReliabilityEstimator, ReliabilityInputError, ReliabilityMonitor, input_of
 from reliability_wrapper.checkpoint import load_checkpoint, save_checkpoint
-from reliability_wrapper.fused import FusedScorer, all_finite, fused_update, mlp_layers
+from reliability_wrapper.fused import PackedEstimators, all_finite, fused_update, mlp_layers
 
 
 def q_net(seed: int = 0) -> nn.Sequential:
@@ -72,8 +72,8 @@ def test_stacked_and_per_tap_groups_agree() -> None:
     m = monitor(hidden=(16,), out_features=4)
     m.update(torch.randn(64, 20) * 0.3)
     feats = m.features(torch.randn(10, 20))
-    a = FusedScorer(m.reliability, m.rnd, stack_rows=1000)(feats)
-    b = FusedScorer(m.reliability, m.rnd, stack_rows=0)(feats)
+    a = PackedEstimators(m.reliability, m.rnd, stack_rows=1000)(feats)
+    b = PackedEstimators(m.reliability, m.rnd, stack_rows=0)(feats)
     assert a is not None and b is not None
     for x, y in zip(a, b):
         for k in x:
@@ -183,6 +183,23 @@ def test_user_mlp_with_activation_settings_is_fused_exactly_as_given() -> None:
     mixed = nn.Sequential(nn.Linear(20, 10), nn.ELU(alpha=0.3), nn.Linear(10, 6), nn.ELU(alpha=1.0), nn.Linear(6, 3))
     assert mlp_layers(mixed) is None
     m.detach()
+
+
+def test_bias_free_later_layers_are_packed() -> None:
+    net = nn.Sequential(nn.Linear(20, 10), nn.Softsign(), nn.Linear(10, 6, bias=False), nn.Softsign(), nn.Linear(6, 3, bias=False))
+    m, ref = (ReliabilityMonitor(q_net(), BoxSampler(-torch.ones(20), torch.ones(20)), rnd=False, estimator_kwargs={"network": net})
+              for _ in range(2))
+    ref.fused = False
+    g = torch.Generator().manual_seed(4)
+    for _ in range(5):
+        obs, irr = torch.randn(32, 20, generator=g), torch.rand(32, 20, generator=g)
+        la, lb = m.update(obs, irr), ref.update(obs, irr)
+        assert la == pytest.approx(lb, rel=1e-4, abs=1e-7)
+    obs = torch.randn(9, 20) * 3
+    assert m._scorer(m.features(obs)) is not None
+    assert_agree(*both_paths(m, obs))
+    m.detach()
+    ref.detach()
 
 
 def test_fused_update_matches_update() -> None:
