@@ -67,6 +67,8 @@ class Config(AgentConfig):
     """number of seeds, run as 0 .. seeds-1"""
     workers: int = 0
     """worker processes for the independent jobs (two per seed); 0: the machine's cores"""
+    ray: str | None = None
+    """address of a Ray cluster (``host:port``) to run the jobs on as Ray tasks instead of local processes"""
     ring_starts: int = 256
     """random ring starts for the ring evaluations (the grid always has 441)"""
     own_starts: int = 256
@@ -350,7 +352,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     t_start = time.perf_counter()
     with logger.parent(params=dataclasses.asdict(cfg), tags={"benchmark": "pointmass_full"}):
         jobs = [(cfg, seed, part, str(out)) for part in ("pools", "full") for seed in range(cfg.seeds)]  # heavy first
-        results = run_jobs(run_job, jobs, cfg.workers)
+        results = run_jobs(run_job, jobs, cfg.workers, cfg.ray)
         seeds = {seed: SeedResult() for seed in range(cfg.seeds)}
         for (_, seed, _, _), res in zip(jobs, results):
             seeds[seed].merge(res)
