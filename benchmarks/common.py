@@ -73,6 +73,9 @@ class AgentConfig:
     otherwise keep the weights of the best check, as SB3's EvalCallback keeps its best model"""
     final_estimator_updates: int = 300
     """estimator updates on the final (kept) DQN's features, from its replay buffer"""
+    refit_estimators: bool = False
+    """fit the estimators to the final (kept) DQN only, from a fresh start
+    (``ReliabilityCallback.refit``), instead of training them beside the DQN and continuing"""
 
 
 @dataclass
@@ -253,15 +256,21 @@ def train_sb3(
             self.bar.close()
 
     t0 = time.perf_counter()
-    if steps > 0:
-        model.learn(steps, callback=CallbackList([*callbacks, ProgressAndStop()]))
+    if steps > 0:  # estimators refitted after training do not train beside it
+        model.learn(steps, callback=CallbackList([*([] if cfg.refit_estimators else callbacks), ProgressAndStop()]))
+        for cb in callbacks:
+            cb.init_callback(model)  # what refit() samples from
     t_dqn = time.perf_counter() - t0
     keep.restore()
     updates = 0
     for cb in callbacks:  # align the estimators with the kept features: the DQN no longer moves
-        for _ in range(cfg.final_estimator_updates if steps > 0 else 0):
-            cb.monitor.update(cb.sample())
-            cb.updates += 1
+        if steps > 0 and cfg.final_estimator_updates > 0:
+            if cfg.refit_estimators:
+                cb.refit(cfg.final_estimator_updates)
+            else:
+                for _ in range(cfg.final_estimator_updates):
+                    cb.monitor.update(cb.sample())
+                    cb.updates += 1
         updates = cb.updates
     stats = _stats(t0, t_dqn, model.num_timesteps, model._n_updates, updates, keep)
     return TrainedAgent(monitors, untrained, stats, model, lambda s, sd: make_monitor(model, s, rnd=False, seed=sd))
@@ -350,7 +359,7 @@ def train_torchrl(
             optim.step()
             target.step()
             grads += 1
-            if i % cfg.estimator_every == 0:
+            if i % cfg.estimator_every == 0 and not cfg.refit_estimators:
                 est_updates += update_estimators()
             if keep.step(n_frames):
                 break
@@ -358,6 +367,9 @@ def train_torchrl(
         collector.shutdown()
     t_dqn = time.perf_counter() - t0
     keep.restore()
+    if steps > 0 and cfg.refit_estimators and cfg.final_estimator_updates > 0:
+        for m in monitors.values():
+            m.reset_estimators()
     for _ in range(cfg.final_estimator_updates if steps > 0 else 0):  # align the estimators with the kept features
         est_updates += update_estimators()
     stats = _stats(t0, t_dqn, n_frames, grads, est_updates, keep)

@@ -177,34 +177,14 @@ def train_monitor(cfg: Config, policy: nn.Module, x: torch.Tensor, std: torch.Te
 
 
 # -- roll-outs -----------------------------------------------------------------------
-class RowTracker:
-    """Env index of each row a roll-out passes: rows keep their order as episodes end, and a
-    surviving row's frames 0-15 are its previous frames 4-19 (the frame stack shifts by one)."""
-
-    def __init__(self) -> None:
-        self.prev: np.ndarray | None = None
-        self.ids = np.zeros(0, dtype=np.int64)
-
-    def __call__(self, obs: np.ndarray) -> np.ndarray:
-        if self.prev is None:
-            self.ids = np.arange(len(obs))
-        elif len(obs) != len(self.prev):
-            ids, j = np.empty(len(obs), dtype=np.int64), 0
-            for i, row in enumerate(obs):
-                while not np.array_equal(row[:16], self.prev[j, 4:]):
-                    j += 1
-                ids[i], j = self.ids[j], j + 1
-            self.ids = ids
-        self.prev = obs.copy()
-        return self.ids
-
-
 def noisy(policy, sigma: np.ndarray, seed: int, guard: ReliabilityGuard | None = None):
-    """``policy`` (or ``guard``) acting on observations with Gaussian sensor noise of std ``sigma``."""
-    rng, track = np.random.default_rng(seed), RowTracker()
+    """``policy`` (or ``guard``) acting on observations with Gaussian sensor noise of std ``sigma``.
 
-    def act(obs: np.ndarray):
-        ids = track(obs)
+    Roll it out with ``rollout(..., env_ids=True)``: the guard keeps its hysteresis per episode.
+    """
+    rng = np.random.default_rng(seed)
+
+    def act(obs: np.ndarray, ids: np.ndarray):
         x = (obs + rng.standard_normal(obs.shape) * sigma).astype(np.float32)
         if guard is None:
             return policy(x)
@@ -278,15 +258,15 @@ def run_seed(cfg: Config, seed: int, out: str) -> dict[str, Any]:
         lvl = f"noise{level}"
         for where, starts in (("grid", grid), ("ring", ring)):
             rec = where == "grid"
-            alone = rollout(noisy(greedy_of(policy), sigma, seed), starts, record_trajectories=rec)
+            alone = rollout(noisy(greedy_of(policy), sigma, seed), starts, record_trajectories=rec, env_ids=True)
             m.update(outcomes(alone, f"narrow/{lvl}/{where}"))
-            m.update(outcomes(rollout(noisy(fallback, sigma, seed), starts, record_trajectories=False), f"fallback/{lvl}/{where}"))
+            m.update(outcomes(rollout(noisy(fallback, sigma, seed), starts, record_trajectories=False, env_ids=True), f"fallback/{lvl}/{where}"))
             runs = [(f"{tn}/{kind}", tn, kind, 1, 1) for tn in monitors for kind in KINDS]
             runs.append((f"clean/reliability_hysteresis{k}-{mm}", "clean", "reliability", k, mm))
             for name, tn, kind, ko, kb in runs:
                 guard = ReliabilityGuard(monitors[tn], fb_torch, thresholds[tn][kind], tap=cfg.tap, kind=kind,
                                          hand_over_after=ko, hand_back_after=kb)
-                res = rollout(noisy(None, sigma, seed, guard), starts, record_trajectories=rec)
+                res = rollout(noisy(None, sigma, seed, guard), starts, record_trajectories=rec, env_ids=True)
                 m.update(outcomes(res, f"guard/{name}/{lvl}/{where}", alone.reached))
                 if rec and name == "clean/reliability" and level == cfg.noise[0]:
                     visited = res

@@ -63,6 +63,11 @@ class Config(AgentConfig):
     n_envs: int = 16
     net_arch: tuple[int, ...] = (128, 128)
     estimator_every: int = 16
+    final_estimator_updates: int = 1000
+    refit_estimators: bool = True
+    """fit the estimators to each kept DQN from a fresh start instead of beside its training
+    (docs/switching.md: estimators trained beside a learning quadrant model switch worse, and
+    more updates on the final buffer do not repair them)"""
     seeds: int = 3
     """number of seeds, run as 0 .. seeds-1"""
     workers: int = 0
@@ -83,8 +88,8 @@ class Config(AgentConfig):
     """training starts rolled out to collect the successful episodes' states (competence monitors)"""
     competence_eps: float = 0.1
     """random-action probability in those roll-outs (a wider cover of the successful paths)"""
-    competence_updates: int = 300
-    """estimator updates of each competence monitor"""
+    competence_updates: int = 1000
+    """estimator updates of each competence monitor (as many as the paper monitor's refit)"""
     samplers: tuple[str, ...] = ("consistent", "box")
     """irrelevant-state samplers compared on the full model (the first one is the main one)"""
     tracking_uri: str = DEFAULT_TRACKING_URI

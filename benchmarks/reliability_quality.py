@@ -156,7 +156,7 @@ class Agent:
 
 
 # -- harness: DQNs trained once, cached ---------------------------------------------------
-_ESTIMATOR_FIELDS = {"estimator_every", "estimator_batch", "final_estimator_updates"}
+_ESTIMATOR_FIELDS = {"estimator_every", "estimator_batch", "final_estimator_updates", "refit_estimators"}
 
 
 def _agent_key(cfg: Config, seed: int, quadrant: int | None) -> str:

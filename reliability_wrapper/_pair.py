@@ -275,3 +275,9 @@ class PairEstimator(nn.Module):
     def _update(self, compute: Callable[[], dict[str, torch.Tensor]]) -> dict[str, float]:
         """:func:`guarded_update`: ``compute`` may fold the batch into buffers before the loss."""
         return guarded_update(self, compute)
+
+    def _restart(self) -> None:
+        """The optimiser's state (Adam's moments and step counts) cleared and ``updates_`` at 0: what ``reset`` shares."""
+        self.optimizer.state.clear()
+        self.optimizer.zero_grad(set_to_none=True)
+        self.updates_.zero_()

@@ -279,6 +279,20 @@ class ReliabilityEstimator(PairEstimator):
 
         return self._update(terms)
 
+    @torch.no_grad()
+    def reset(self) -> None:
+        """Back to untrained: the evaluator an exact copy of the reference again (reliability
+        exactly 0 everywhere), running statistics, optimiser state and ``updates_`` cleared.
+
+        The reference is kept, so a refit after :meth:`reset` learns the same scale. Use it to
+        fit the estimator to a policy whose features changed since it was trained (see
+        :meth:`~reliability_wrapper.ReliabilityMonitor.reset_estimators`).
+        """
+        self.evaluator.load_state_dict(self.reference.state_dict())
+        if self.standardizer is not None:
+            self.standardizer.reset()
+        self._restart()
+
     def extra_repr(self) -> str:
         c = self.config
         return f"in_features={c['in_features']}, lam={c['lam']}, p={c['p']}, updates={int(self.updates_)}"

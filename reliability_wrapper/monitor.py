@@ -371,6 +371,17 @@ class ReliabilityMonitor(nn.Module):
             self.generator.set_state(generator_state)
             raise
 
+    def reset_estimators(self) -> None:
+        """Every estimator back to untrained (:meth:`ReliabilityEstimator.reset`, :meth:`RNDEstimator.reset`).
+
+        Reliability reads exactly 0 everywhere again. Then train the estimators on the
+        policy's final buffer: estimators trained beside a learning agent followed features
+        that moved, and further updates do not always undo that (``docs/switching.md``
+        measures it on the point-mass quadrant models).
+        """
+        for est in (*self.reliability.values(), *self.rnd.values()):
+            est.reset()
+
     def config_dict(self) -> dict[str, Any]:
         """What a checkpoint manifest records about this monitor."""
         return {

@@ -68,6 +68,8 @@ class RNDEstimator(PairEstimator):
         self.target = target
         self.predictor = predictor
         self.target.requires_grad_(False)
+        # the predictor's initial weights, for reset() (not state: a checkpoint loads into an estimator built alike)
+        object.__setattr__(self, "_predictor_init", {k: v.detach().clone() for k, v in predictor.state_dict().items()})
         self._finish(in_features, lr)
         self.config: dict[str, Any] = {
             "in_features": in_features,
@@ -93,6 +95,12 @@ class RNDEstimator(PairEstimator):
         err = self(self._check(x))
         big = torch.finfo(err.dtype).max
         return torch.nan_to_num(err, nan=big, posinf=big)
+
+    @torch.no_grad()
+    def reset(self) -> None:
+        """Back to untrained: the predictor's weights as built, optimiser state and ``updates_`` cleared."""
+        self.predictor.load_state_dict(self._predictor_init)
+        self._restart()
 
     def loss(self, trained: Any) -> dict[str, torch.Tensor]:
         """The predictor's distillation loss on trained states: ``{"loss"}``."""

@@ -58,6 +58,14 @@ class RunningStandardizer(nn.Module):
         self.register_buffer("var", torch.ones(features))
         self.register_buffer("tail", torch.ones(()))
 
+    @torch.no_grad()
+    def reset(self) -> None:
+        """Forget every batch folded in: the statistics of a standardiser just built."""
+        self.count.zero_()
+        self.mean.zero_()
+        self.var.fill_(1.0)
+        self.tail.fill_(1.0)
+
     def std(self) -> torch.Tensor:
         """Per-feature standard deviation used for the z-scores (floored, never 0).
 

@@ -71,6 +71,22 @@ def test_scores_are_per_step_and_policy_sees_only_live_copies() -> None:
     assert np.isnan(result.scores["dist"][0, n0:]).all() and np.isfinite(result.scores["dist"][0, :n0]).all()
 
 
+def test_env_ids_name_the_start_of_each_row_as_episodes_end() -> None:
+    seen: list[tuple[np.ndarray, np.ndarray]] = []
+    controller = goal_seeking_policy()
+
+    def policy(obs: np.ndarray, ids: np.ndarray):
+        seen.append((ids, decode_observation(obs)[0]))
+        return controller(obs)
+
+    starts = np.array([[0.0, 300.0], [0.0, 20.0], [250.0, 0.0]])
+    result = rollout(policy, starts, env_ids=True)
+    assert seen[0][0].tolist() == [0, 1, 2] and 1 not in seen[-1][0].tolist()  # the near start finished first
+    for ids, pos in seen:  # each row is the episode its id says: it lies on that start's trajectory
+        for i, p in zip(ids, pos):
+            assert np.min(np.hypot(*(result.positions[i] - p).T)[: result.lengths[i]]) < 1e-3
+
+
 def test_no_goal_and_leaving_with_terminate_outside() -> None:
     result = rollout(still, np.array([[100.0, 100.0]]), max_steps=5)
     assert not result.reached[0] and math.isnan(result.steps_to_goal[0]) and result.lengths[0] == 5

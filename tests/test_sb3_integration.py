@@ -217,3 +217,32 @@ def test_missing_library_gives_install_hint(library: str, module: str) -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout
     assert f"pip install 'reliability-wrapper[{module}]'" in out, out
+
+
+def test_refit_fits_the_estimators_afresh_to_the_final_policy() -> None:
+    """``refit_updates`` at the end of learn(): the estimators equal a fresh monitor trained on the same batches."""
+    model = build("DQN")
+    reliable = wrap(model)
+    callback = reliable.callback(batch_size=64, train_freq=2, refit_updates=25)
+    model.learn(STEPS, callback=callback)
+    mon = reliable.monitor
+    assert all(int(e.updates_) == 25 for e in (*mon.reliability.values(), *mon.rnd.values()))
+    assert callback.updates > 25  # the updates during learn() are counted too
+
+    # the same as a fresh monitor, built alike, trained by a callback drawing the same rows
+    fresh = wrap(model)
+    twin = ReliabilityCallback(fresh.monitor, batch_size=64)
+    twin.init_callback(model)
+    twin.rng = np.random.default_rng([mon.seed, 0x5B3])
+    callback.rng = np.random.default_rng([mon.seed, 0x5B3])
+    fresh.monitor.generator.manual_seed(7)
+    mon.generator.manual_seed(7)
+    assert twin.refit(10) == 10 and callback.refit(10) == 10
+    obs = torch.as_tensor(observations(model, 8), dtype=torch.float32)
+    a, b = mon.score(obs), fresh.monitor.score(obs)
+    for tap in a.reliability:
+        assert torch.allclose(a.reliability[tap], b.reliability[tap], atol=1e-6), tap
+    with pytest.raises(ValueError, match="updates"):
+        callback.refit(0)
+    with pytest.raises(ValueError, match="refit_updates"):
+        ReliabilityCallback(mon, refit_updates=-1)

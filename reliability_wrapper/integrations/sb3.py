@@ -195,6 +195,8 @@ class ReliabilityCallback(BaseCallback):
     :param batch_size: observations per update (the paper: 1024; 256 by default, see above).
     :param gradient_steps: updates each time.
     :param learning_starts: no updates before this many timesteps.
+    :param refit_updates: at the end of ``learn()``, :meth:`refit` the estimators with this
+        many updates on the final buffer (0: keep what training beside the agent gave).
     :param verbose: SB3 verbosity.
     """
 
@@ -205,6 +207,7 @@ class ReliabilityCallback(BaseCallback):
         batch_size: int = 256,
         gradient_steps: int = 1,
         learning_starts: int = 0,
+        refit_updates: int = 0,
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose)
@@ -213,6 +216,9 @@ class ReliabilityCallback(BaseCallback):
                 raise ValueError(f"{name} must be a positive int, got {value!r}")
         if learning_starts < 0:
             raise ValueError(f"learning_starts must be >= 0, got {learning_starts}")
+        if not (isinstance(refit_updates, int) and refit_updates >= 0):
+            raise ValueError(f"refit_updates must be an int >= 0, got {refit_updates!r}")
+        self.refit_updates = refit_updates
         self.monitor = monitor
         self.train_freq, self.batch_size = train_freq, batch_size
         self.gradient_steps, self.learning_starts = gradient_steps, learning_starts
@@ -267,23 +273,55 @@ class ReliabilityCallback(BaseCallback):
         if due > self._due:
             self._pending += (due - self._due) * self.gradient_steps
             self._due = due
-        while self._pending > 0:
-            batch = self.sample()
-            if batch is None:
-                break
+        while self._pending > 0 and self._train_once():
             self._pending -= 1
-            try:
-                self.last_logs = self.monitor.update(batch)
-            except ReliabilityUpdateError as exc:  # refused: the estimators are exactly as before
-                self.skipped += 1
+        return True
+
+    def _on_training_end(self) -> None:
+        if self.refit_updates:
+            self.refit(self.refit_updates)
+
+    def _train_once(self) -> bool:
+        """One update from a buffer batch; ``False`` when the buffer is empty."""
+        batch = self.sample()
+        if batch is None:
+            return False
+        try:
+            self.last_logs = self.monitor.update(batch)
+        except ReliabilityUpdateError as exc:  # refused: the estimators are exactly as before
+            self.skipped += 1
+            if self.logger is not None:
                 self.logger.record("skipped_updates", self.skipped)
-                if self.skipped == 1:
-                    warnings.warn(f"ReliabilityCallback skipped an update (counted in .skipped): {exc}", RuntimeWarning, stacklevel=2)
-                continue
-            self.updates += 1
+            if self.skipped == 1:
+                warnings.warn(f"ReliabilityCallback skipped an update (counted in .skipped): {exc}", RuntimeWarning, stacklevel=3)
+            return True
+        self.updates += 1
+        if self.logger is not None:
             for key, value in self.last_logs.items():
                 self.logger.record_mean(key, value)
         return True
+
+    def refit(self, updates: int) -> int:
+        """Fit the estimators afresh to the policy as it is now, from the agent's current buffer.
+
+        Every estimator is reset to untrained
+        (:meth:`~reliability_wrapper.ReliabilityMonitor.reset_estimators`), then takes
+        ``updates`` updates on batches drawn as during training. Use it after ``learn()`` (or
+        after restoring a best checkpoint): estimators trained beside a learning agent followed
+        features that kept moving, and more updates on the final buffer do not always undo that
+        (``docs/switching.md``).
+
+        :param updates: updates to take, > 0.
+        :return: the updates taken (fewer if the buffer is empty or some were refused).
+        """
+        if not (isinstance(updates, int) and updates > 0):
+            raise ValueError(f"updates must be a positive int, got {updates!r}")
+        self.monitor.reset_estimators()
+        before = self.updates
+        for _ in range(updates):
+            if not self._train_once():
+                break
+        return self.updates - before
 
 
 class ReliableModel:

@@ -4,7 +4,9 @@ A policy is any callable ``policy(obs) -> actions`` or ``policy(obs) -> (actions
 scores)`` with ``obs`` a float32 ``(n, 20)`` array, ``actions`` ``n`` ints in ``0..8``
 and ``scores`` a dict of name -> ``(n,)`` arrays (e.g. reliability, RND
 uncertainty). Only the copies still running are passed, so ``n`` shrinks as
-episodes end. A score recorded at step ``t`` belongs to the state the action of
+episodes end; ``rollout(..., env_ids=True)`` calls ``policy(obs, env_ids)`` with the
+start index of each row, for policies that keep state per episode (a guard's or a
+switch's hysteresis). A score recorded at step ``t`` belongs to the state the action of
 step ``t`` was chosen in; the state reached by the last step is not scored.
 """
 
@@ -125,6 +127,7 @@ def rollout(
     max_steps: int = MAX_STEPS,
     terminate_outside: bool = False,
     record_trajectories: bool = True,
+    env_ids: bool = False,
 ) -> RolloutResult:
     """Run one episode from each start, all at once, with zero initial velocity.
 
@@ -134,6 +137,8 @@ def rollout(
     :param terminate_outside: whether leaving the arena ends an episode with -10
         (False in the paper's evaluation).
     :param record_trajectories: keep ``positions`` (needed by :func:`score_map`).
+    :param env_ids: call ``policy(obs, ids)`` with ``ids`` the ``(n,)`` start index of each
+        row passed (rows are the episodes still running).
     :return: the :class:`RolloutResult`.
     """
     starts = np.asarray(starts, dtype=np.float64)
@@ -159,7 +164,8 @@ def rollout(
         idx = np.flatnonzero(alive)
         if idx.size == 0:
             break
-        act, step_scores = _split_output(policy(core.observations()[idx]), idx.size)
+        obs = core.observations()[idx]
+        act, step_scores = _split_output(policy(obs, idx.copy()) if env_ids else policy(obs), idx.size)
         if t == 0:
             scores = {k: np.full((b, t_max), np.nan) for k in step_scores}
         if set(step_scores) != set(scores):
