@@ -4,15 +4,16 @@
     python benchmarks/pointmass_full.py --quick    # every phase, small budgets, 1 seed
     mlflow ui --backend-store-uri sqlite:///mlflow.db
 
-Per seed, as two independent jobs (``common.run_jobs``, one process each):
+Per seed, as independent jobs (``common.run_jobs``: worker processes or Ray tasks):
 
 - *full*: a DQN on the full ring with reliability and RND estimators on its input and
   features (trained from the replay buffer, never touching the DQN), evaluated before and
   after training on the 441 starts of Eq. 13; two irrelevant-state samplers compared.
-- *pools*: four quadrant models (Eq. 19), each retrained until it solves its own quadrant;
-  an untrained model and an anti-goal model (trained on the negated reward); a competence
-  monitor per model (docs/switching.md); every model alone, then switching in three pools
-  under five rules, from the ring and from the grid.
+- *member:<name>*, one job per model: four quadrant models (Eq. 19), each retrained until it
+  solves its own quadrant; an untrained model and an anti-goal model (trained on the negated
+  reward); a competence monitor per model (docs/switching.md).
+- *pools*, once a seed's members are trained: every model alone, then switching in three
+  pools under five rules, from the ring and from the grid.
 
 Then the claims are checked in code across seeds and everything lands in ``summary.json``,
 ``summary.md``, PNG figures and one MLflow parent run with a child run per model and per
@@ -226,28 +227,26 @@ def run_full(cfg: Config, seed: int, out: Path) -> SeedResult:
     return res
 
 
-def run_pools(cfg: Config, seed: int, out: Path) -> SeedResult:
-    """Quadrant, untrained and anti-goal models alone, then every pool under every rule."""
+def run_member(cfg: Config, seed: int, name: str) -> pools.MemberState:
+    """Train one pool member (a job of its own: the members of all seeds share the workers)."""
+    state = pools.member_job(cfg, seed, name, TRAINERS[cfg.framework], cfg.samplers[0], make_sampler(cfg.samplers[0]))
+    print(f"[seed {seed}] train {name}: {state.stats['member/seconds']:.1f} s", flush=True)
+    return state
+
+
+def run_pools(cfg: Config, seed: int, out: Path, states: list[pools.MemberState]) -> SeedResult:
+    """The seed's members (trained by :func:`run_member`) alone, then every pool under every rule."""
     import switch_figures
 
     res, figs = SeedResult(), cfg.figures and seed == 0
-    train, name0 = TRAINERS[cfg.framework], cfg.samplers[0]
     ring, grid = ring_starts(cfg.ring_starts, np.random.default_rng(10_000 + seed)), grid_starts()
-    t0 = time.perf_counter()
-    members: dict[str, pools.Member] = {}
-    for name in MODELS:
-        quadrant = pools.QUADRANTS.index(name) + 1 if name in pools.QUADRANTS else None
-        own = ring_starts(cfg.own_starts, np.random.default_rng(30_000 + seed), quadrant) if quadrant else None
-        agent, gate = pools.train_member(train, cfg, seed, name, name0, make_sampler(name0), own)
-        comp, cstats = pools.competence_monitor(agent, make_sampler(name0), quadrant, cfg, seed, cfg.competence_starts,
-                                                cfg.competence_eps, cfg.competence_updates)
-        members[name] = pools.Member(name, agent, agent.monitors[name0], comp, quadrant, {**gate, **cstats})
-    _phase(res, seed, "train pool models", t0)
+    members = {st.name: pools.rebuild(st, make_sampler(cfg.samplers[0])) for st in states}
+    res.timings["train pool models"] = sum(st.stats["member/seconds"] for st in states)
     t0 = time.perf_counter()
     alone: dict[str, RolloutResult] = {}
     for name, mem in members.items():
         m, g = _alone(scored_policy(mem.paper, {"competence": mem.competence}), ring, grid, figs)
-        res.runs[name] = {**score_metrics(g, None), **m, **mem.agent.stats, **mem.competence_stats}
+        res.runs[name] = {**score_metrics(g, None), **m, **mem.stats}
         res.starts[name] = (g.start_scores["reliability/both"], g.reached)
         res.comparison[name] = _point(g)
         alone[name] = g
@@ -287,13 +286,20 @@ def _rekey(result: RolloutResult, key: str) -> RolloutResult:
     return dataclasses.replace(result, scores={"reliability/both": result.scores[key]})
 
 
-def run_job(cfg: Config, seed: int, part: str, out: str) -> SeedResult:
-    """One independent job (module level, plain arguments: it runs in a worker process)."""
+def run_job(cfg: Config, seed: int, part: str, out: str, states: list[pools.MemberState] | None = None) -> Any:
+    """One independent job (module level, plain arguments: it runs in a worker process).
+
+    ``part``: ``"full"``; ``"member:<name>"`` (one pool member, see :data:`MODELS`); ``"pools"``
+    (the seed's members, given as ``states``, alone and switched).
+    """
     torch.set_num_threads(1)
-    parts = {"full": run_full, "pools": run_pools}
-    if part not in parts:
-        raise ValueError(f"unknown part {part!r}; choose one of {sorted(parts)}")
-    return parts[part](cfg, seed, Path(out))
+    if part == "full":
+        return run_full(cfg, seed, Path(out))
+    if part.startswith("member:") and part[len("member:"):] in MODELS:
+        return run_member(cfg, seed, part[len("member:"):])
+    if part == "pools" and states is not None:
+        return run_pools(cfg, seed, Path(out), states)
+    raise ValueError(f"unknown part {part!r}; choose 'full', 'pools' (with states) or one of {[f'member:{m}' for m in MODELS]}")
 
 
 # -- across seeds -----------------------------------------------------------------------
@@ -356,10 +362,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     with logger.parent(params=dataclasses.asdict(cfg), tags={"benchmark": "pointmass_full"}):
-        jobs = [(cfg, seed, part, str(out)) for part in ("pools", "full") for seed in range(cfg.seeds)]  # heavy first
+        # wave 1: every model of every seed is its own job, heaviest first; wave 2: each seed's pools
+        parts = [*(f"member:{q}" for q in pools.QUADRANTS), "full", "member:anti_goal", "member:untrained"]
+        jobs = [(cfg, seed, part, str(out)) for part in parts for seed in range(cfg.seeds)]
         results = run_jobs(run_job, jobs, cfg.workers, cfg.ray)
         seeds = {seed: SeedResult() for seed in range(cfg.seeds)}
-        for (_, seed, _, _), res in zip(jobs, results):
+        states: dict[int, list[pools.MemberState]] = {seed: [] for seed in range(cfg.seeds)}
+        for (_, seed, part, _), res in zip(jobs, results):
+            seeds[seed].merge(res) if part == "full" else states[seed].append(res)
+        order = {name: i for i, name in enumerate(MODELS)}
+        pool_jobs = [(cfg, seed, "pools", str(out), sorted(states[seed], key=lambda st: order[st.name])) for seed in range(cfg.seeds)]
+        for (_, seed, *_), res in zip(pool_jobs, run_jobs(run_job, pool_jobs, cfg.workers, cfg.ray)):
             seeds[seed].merge(res)
         seeds = {s: dataclasses.replace(r, runs={k: r.runs[k] for k in ("full", *MODELS, *_pool_runs())}) for s, r in seeds.items()}
         agg = aggregate(seeds)

@@ -14,8 +14,11 @@ reliability, lowest RND uncertainty, highest max-Q, random.
 
 from __future__ import annotations
 
+import io
+import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import torch
@@ -40,11 +43,52 @@ class Member:
     """One model of a pool: its monitors and what it was trained on."""
 
     name: str
-    agent: TrainedAgent
     paper: ReliabilityMonitor
     competence: ReliabilityMonitor
     quadrant: int | None
-    competence_stats: dict[str, float]
+    stats: dict[str, float] = field(default_factory=dict)
+    """the training's and the competence monitor's stats"""
+
+
+@dataclass
+class MemberState:
+    """A trained member as plain data: what a worker process hands back (``rebuild`` makes a :class:`Member`)."""
+
+    name: str
+    framework: str
+    quadrant: int | None
+    model: bytes
+    paper: dict[str, Any]
+    competence: dict[str, Any]
+    seeds: tuple[int, int]
+    """the paper and the competence monitor's seeds"""
+    stats: dict[str, float]
+
+
+def _model_bytes(agent: TrainedAgent, framework: str) -> bytes:
+    buf = io.BytesIO()
+    agent.model.save(buf) if framework == "sb3" else torch.save(agent.model, buf)
+    return buf.getvalue()
+
+
+def rebuild(state: MemberState, sampler) -> Member:
+    """The :class:`Member` of a :class:`MemberState`: the model loaded, both monitors on it with their weights."""
+    buf = io.BytesIO(state.model)
+    if state.framework == "sb3":
+        from stable_baselines3 import DQN
+
+        from reliability_wrapper.integrations.sb3 import make_monitor
+
+        model = DQN.load(buf, device="cpu")
+    else:
+        from reliability_wrapper.integrations.torchrl import make_monitor
+
+        model = torch.load(buf, weights_only=False)
+    paper = make_monitor(model, sampler, rnd=True, seed=state.seeds[0])
+    paper.load_state_dict(state.paper)
+    competence = make_monitor(model, sampler, rnd=False, seed=state.seeds[1])
+    competence.load_state_dict(state.competence)
+    return Member(state.name, paper, competence, state.quadrant, dict(state.stats))
 
 
 def start_quadrant(points: np.ndarray) -> np.ndarray:
@@ -75,6 +119,11 @@ def success_observations(monitor: ReliabilityMonitor, starts: np.ndarray, eps: f
     return (np.concatenate(kept) if kept else np.zeros((0, starts.shape[1]))), res.goal_ratio
 
 
+def competence_seed(seed: int) -> int:
+    """The competence monitor's seed for a member trained with ``seed``."""
+    return seed + 50_000
+
+
 def competence_monitor(agent: TrainedAgent, sampler, quadrant: int | None, cfg: AgentConfig, seed: int,
                        n_starts: int, eps: float, updates: int) -> tuple[ReliabilityMonitor, dict[str, float]]:
     """A fresh monitor on ``agent``'s policy trained only on its successful episodes' states.
@@ -86,7 +135,7 @@ def competence_monitor(agent: TrainedAgent, sampler, quadrant: int | None, cfg: 
     paper = next(iter(agent.monitors.values()))
     starts = ring_starts(n_starts, np.random.default_rng(20_000 + seed), quadrant)
     obs, ratio = success_observations(paper, starts, eps, seed)
-    mon = agent.new_monitor(sampler, seed + 50_000)
+    mon = agent.new_monitor(sampler, competence_seed(seed))
     g = torch.Generator().manual_seed(seed)
     done = 0
     if len(obs):
@@ -181,3 +230,17 @@ def train_member(train: Callable[..., TrainedAgent], cfg, seed: int, name: str, 
             break
     stats = {"own_quadrant/success_rate": own, "solved": float(own >= cfg.solved_ratio), "attempts": float(attempt)}
     return agent, stats
+
+
+def member_job(cfg, seed: int, name: str, train: Callable[..., TrainedAgent], sampler_name: str, sampler) -> MemberState:
+    """Train one member (:func:`train_member`) and its competence monitor; the result as plain data."""
+    t0 = time.perf_counter()
+    quadrant = QUADRANTS.index(name) + 1 if name in QUADRANTS else None
+    own = ring_starts(cfg.own_starts, np.random.default_rng(30_000 + seed), quadrant) if quadrant else None
+    agent, gate = train_member(train, cfg, seed, name, sampler_name, sampler, own)
+    comp, cstats = competence_monitor(agent, sampler, quadrant, cfg, seed, cfg.competence_starts, cfg.competence_eps,
+                                      cfg.competence_updates)
+    paper = agent.monitors[sampler_name]
+    stats = {**agent.stats, **gate, **cstats, "member/seconds": time.perf_counter() - t0}
+    return MemberState(name, cfg.framework, quadrant, _model_bytes(agent, cfg.framework), paper.state_dict(), comp.state_dict(),
+                       (paper.seed, comp.seed), stats)
