@@ -123,3 +123,26 @@ def test_trainers_untrained_and_negated_reward(framework):
     assert fresh.score(x).reliability["both"].max().item() == 0.0 and not fresh.rnd
     mon, stats = pools.competence_monitor(anti, ConsistentStateSampler(), 2, cfg, 0, n_starts=8, eps=0.1, updates=3)
     assert stats["competence/updates"] == (3.0 if stats["competence/states"] else 0.0)
+    # a member crosses process boundaries as plain data and comes back scoring exactly alike
+    state = pools.MemberState("anti_goal", framework, None, pools._model_bytes(anti, framework),
+                              anti.monitors["consistent"].state_dict(), mon.state_dict(),
+                              (anti.monitors["consistent"].seed, mon.seed), {"x": 1.0})
+    back = pools.rebuild(state, ConsistentStateSampler())
+    obs = 0.3 * torch.randn(6, 20, generator=torch.Generator().manual_seed(0))
+    for before, after in ((anti.monitors["consistent"], back.paper), (mon, back.competence)):
+        a, b = before.score(obs), after.score(obs)
+        assert torch.equal(common.q_values(a.output), common.q_values(b.output))
+        assert all(torch.equal(a.reliability[k], b.reliability[k]) for k in a.reliability)
+        assert all(torch.equal(a.rnd[k], b.rnd[k]) for k in a.rnd)
+    assert back.stats == {"x": 1.0} and back.paper.policy is back.competence.policy
+
+
+def test_refit_trains_the_estimators_only_on_the_kept_model():
+    from reliability_wrapper.pointmass import ConsistentStateSampler
+
+    cfg = common.AgentConfig(n_envs=4, learning_starts=200, batch_size=64, estimator_batch=64, estimator_every=1,
+                             check_every=10**6, final_estimator_updates=7, net_arch=(16, 16), refit_estimators=True)
+    agent = common.train_sb3(cfg, 0, 1, {"consistent": ConsistentStateSampler()}, steps=600)
+    mon = agent.monitors["consistent"]
+    assert agent.stats["train/estimator_updates"] == 7  # none beside the DQN, 7 on the final buffer
+    assert all(int(e.updates_) == 7 for e in (*mon.reliability.values(), *mon.rnd.values()))
