@@ -125,13 +125,17 @@ def _bias(layer: nn.Linear) -> torch.Tensor:
     return layer.bias if layer.bias is not None else layer.weight.new_zeros(layer.out_features)
 
 
-def pack(pairs: Sequence[Pair], side: str, offsets: Mapping[str, tuple[int, int]], total: int, stats: Mapping[str, Stats]) -> Layers:
+def pack(
+    pairs: Sequence[Pair], side: str, offsets: Mapping[str, tuple[int, int]], total: int, stats: Mapping[str, Stats], *, centred: bool = False
+) -> Layers:
     """Packed ``(weight, bias)`` per layer of the networks of ``pairs`` (differentiable under grad).
 
     The group reads every tap standardised where the tap's reliability estimator has a
     running standardisation (``z = (x - mean) / std``, what its networks read, so their
     weights are packed as they are); any other network on such a tap reads ``x`` itself,
-    so its first layer is refolded: ``W x + b = (W std) z + (b + W mean)``.
+    so its first layer is refolded: ``W x + b = (W std) z + (b + W mean)``. With
+    ``centred`` the group reads such a tap centred instead (``x - mean``, what scoring
+    feeds): networks reading z-scores get ``W / std``, the others ``b + W mean``.
 
     :param pairs: the group's pairs.
     :param side: ``"frozen"``, ``"trained"`` or ``"both"`` (frozen and trained interleaved per pair).
@@ -145,9 +149,14 @@ def pack(pairs: Sequence[Pair], side: str, offsets: Mapping[str, tuple[int, int]
     first_w, first_b = [], []
     for pr, net in nets:
         w, b = net[0].weight, _bias(net[0])
-        if pr.tap in stats and not pr.reads_z:  # a raw-input network reads the tap's z-scores refolded
+        if pr.tap in stats and (centred or not pr.reads_z):  # refolded onto what the group reads
             mean, std = stats[pr.tap]
-            w, b = w * std, b + w @ mean
+            if not centred:
+                w, b = w * std, b + w @ mean
+            elif pr.reads_z:
+                w = w / std
+            else:
+                b = b + w @ mean
         lo, hi = offsets[pr.tap]
         first_w.append(F.pad(w, (lo, total - hi)) if (lo, hi) != (0, total) else w)
         first_b.append(b)

@@ -55,112 +55,21 @@ from torch import nn
 from torch.nn import functional as F
 
 from ._packing import Pair, Stats, distance, groups_of, mlp_layers, pack, pairs_of, run, softsign_, standardizer_of
+from ._scoring import Layout, offsets_of
+from ._staleness import TensorKey, generation
 from ._validation import as_batch
 from .estimator import ReliabilityEstimator, one_sided_abs
-from .keys import BOTH, RELIABILITY, RND
+from .keys import RELIABILITY, RND
 from .rnd import RNDEstimator
-from .standardizer import RunningStandardizer
 
 __all__ = ["PackedEstimators", "all_finite", "fused_update", "mlp_layers"]
 
 Terms = dict[tuple[str, str], dict[str, torch.Tensor]]
 
 
-def _offsets(taps: list[str], widths: Mapping[str, int]) -> tuple[dict[str, tuple[int, int]], int]:
-    offsets, total = {}, 0
-    for t in taps:
-        offsets[t], total = (total, total + widths[t]), total + widths[t]
-    return offsets, total
-
-
-class _ScoreGroup:
-    """Pairs of one architecture, both networks of each in one pass; weights are detached copies."""
-
-    def __init__(self, pairs: list[Pair], taps: list[str], widths: Mapping[str, int], stats: Mapping[str, Stats]) -> None:
-        self.pairs, self.taps = pairs, taps
-        self.offsets, total = _offsets(taps, widths)
-        act = pairs[0].act
-        self.act = softsign_ if isinstance(act, nn.Softsign) else act
-        with torch.no_grad():
-            layers = pack(pairs, "both", self.offsets, total, stats)
-            (self.w1, self.b1), self.hidden = layers[0], layers[1:-1]
-            w, b = layers[-1]  # (2P, out, h): pair i's networks at 2i (frozen) and 2i + 1 (trained)
-            self.wl, self.bl = torch.cat([-w[0::2], w[1::2]], 2), b[1::2] - b[0::2]
-        self.n_rel = sum(pr.kind == RELIABILITY for pr in pairs)
-        self.rel_taps = [pr.tap for pr in pairs if pr.kind == RELIABILITY]
-        self.unc_taps = [pr.tap for pr in pairs if pr.kind != RELIABILITY]
-        self.out = float(pairs[0].frozen[-1].out_features)
-        self.factors = [(i, *self.offsets[pr.tap], pr.standardizer) for i, pr in enumerate(pairs) if pr.has_factor]
-
-    def tensors(self) -> list[torch.Tensor]:
-        return [self.w1, self.b1, self.wl, self.bl, *[t for wb in self.hidden for t in wb]]
-
-    def diff(self, x: torch.Tensor) -> torch.Tensor:
-        """``(P, out, N)`` differences ``trained(x) - frozen(x)`` of every pair, from ``(N, in_total)`` group inputs."""
-        n, p = x.shape[0], len(self.pairs)
-        h = self.act(torch.addmm(self.b1, self.w1, x.t()))  # (2P h1, N)
-        if self.hidden:
-            h = h.view(2 * p, -1, n)
-            for w, b in self.hidden:
-                h = self.act(torch.baddbmm(b, w, h))  # (2P, h_k, N)
-        h = h.view(p, -1, n)  # pair i's rows: [h_a; h_b]
-        if p == 1:
-            return torch.addmm(self.bl[0], self.wl[0], h[0]).unsqueeze(0)
-        return torch.baddbmm(self.bl, self.wl, h)
-
-    def scores(self, x: torch.Tensor, factors: bool = True) -> tuple[torch.Tensor | None, torch.Tensor | None]:
-        """``(reliability (R, N), uncertainty (U, N))`` of the group's pairs, reliability first (``factors``: with far-state factors)."""
-        d = self.diff(x)
-        r = u = None
-        if self.n_rel:
-            # softsign(mean_k |d|) = s / (k + s) with s = sum_k |d|; overflow (NaN) -> 0
-            s = (d[: self.n_rel] if self.unc_taps else d).abs_().sum(1)
-            r = torch.nan_to_num_(s.div_(s + self.out), nan=0.0)
-            for i, lo, hi, std in self.factors if factors else ():
-                r[i].mul_(std.factor(x[:, lo:hi]))  # the tap's columns are its z-scores
-        if self.unc_taps:
-            big = torch.finfo(d.dtype).max
-            u = torch.nan_to_num_((d[self.n_rel :] if self.n_rel else d).square_().mean(1), nan=big, posinf=big)
-        return r, u
-
-
-class _FactorPlan:
-    """Every far-state factor of one stacked group, the gate's included, in a few operations.
-
-    For :class:`~reliability_wrapper.standardizer.RunningStandardizer`: ``m_t = mean_k z_k^2``
-    over tap ``t``'s columns is one product ``z^2 @ S`` (``S`` holds ``1 / (width tail)``), then
-    ``exp(-decay relu(m / tail - 1))`` for all taps at once, as its :meth:`factor`.
-    """
-
-    def __init__(self, group: _ScoreGroup, total: int, gate: str | None) -> None:
-        rel = [pr for pr in group.pairs if pr.kind == RELIABILITY]
-        taps = [pr.tap for pr in rel if pr.has_factor]
-        std0 = rel[0].standardizer if rel else None
-        w = std0.tail if std0 is not None else torch.zeros(())
-        self.s = w.new_zeros(total, len(taps))
-        self.neg_decay = w.new_tensor([-pr.standardizer.decay for pr in rel if pr.has_factor])
-        for j, pr in enumerate(pr for pr in rel if pr.has_factor):
-            lo, hi = group.offsets[pr.tap]
-            self.s[lo:hi, j] = 1.0 / ((hi - lo) * float(pr.standardizer.tail))
-        # reliability row i takes factor column own[i] (or none) times the gate's column (or none)
-        g = taps.index(gate) if gate in taps else None
-        self.cols = [[c for c in ((taps.index(pr.tap) if pr.has_factor else None), (g if pr.tap != gate else None)) if c is not None] for pr in rel]
-
-    def apply(self, r: torch.Tensor, x: torch.Tensor) -> None:
-        """Multiply the ``(R, N)`` reliabilities by their factors, from the ``(N, total)`` group input."""
-        f = torch.mm(x.square(), self.s).sub_(1.0).relu_().mul_(self.neg_decay).exp_().nan_to_num_(nan=0.0)  # (N, F)
-        for i, cols in enumerate(self.cols):
-            for c in cols:
-                r[i].mul_(f[:, c])
-
-
-def _plannable(group: _ScoreGroup) -> bool:
-    return all(type(pr.standardizer) is RunningStandardizer for pr in group.pairs if pr.has_factor)
-
-
 def _group_terms(pairs: list[Pair], taps: list[str], xs: Mapping[str, torch.Tensor], n: int, stats: Mapping[str, Stats]) -> Terms:
     """Differentiable loss terms of one group's pairs on ``N`` rows, the first ``n`` trained."""
-    offsets, total = _offsets(taps, {t: xs[t].shape[1] for t in taps})
+    offsets, total = offsets_of(taps, {t: xs[t].shape[1] for t in taps})
     x_t = (xs[taps[0]] if len(taps) == 1 else torch.cat([xs[t] for t in taps], 1)).t()
     act = pairs[0].act
     p, n_rel = len(pairs), sum(pr.kind == RELIABILITY for pr in pairs)
@@ -211,32 +120,43 @@ class PackedEstimators:
             raise ValueError("PackedEstimators needs at least one estimator")
         self.reliability, self.rnd = reliability, rnd
         self.stack_rows = int(stack_rows)
-        self._modules: list[nn.Module] = []
-        self._nets: list[int] = []
-        self._key: tuple[Any, ...] | None = None
-        self._groups: dict[bool, list[_ScoreGroup]] = {}
-        self._plans: dict[str | None, _FactorPlan] = {}
+        self._generation = -1  # structure: rebuilt when a module, parameter or buffer is assigned
+        self._watch: TensorKey | None = None  # values: rebuilt when one changes in place or is replaced
+        self._signature: list[int] = []
+        self._layouts: dict[tuple[bool, str | None], Layout] = {}
         self._pairs: list[Pair] | None = None
         self._untrained = True
         self.refreshes = 0
 
-    def _sync(self) -> None:
-        modules = [*self.reliability.values(), *self.rnd.values()]
-        nets = [id(m) for e in modules for m in e.children()]  # a network replaced by another
-        if len(modules) != len(self._modules) or any(m is not o for m, o in zip(modules, self._modules)) or nets != self._nets:
-            self.taps, self._modules, self._nets, self._key = list(self.reliability or self.rnd), modules, nets, None
-            self._tensors = [t for m in modules for t in (*m.parameters(), *m.buffers())]
-            self._pairs = pairs_of(self.reliability, self.rnd)
-            self._sizes = {t: e.in_features for t, e in (self.reliability or self.rnd).items()}
-        key = (*map(_version, self._tensors), *map(torch.Tensor.data_ptr, self._tensors))
-        if key == self._key:
+    def _structure(self) -> None:
+        """The pairs, taps and widths, re-read when anything was assigned since (:func:`generation`)."""
+        gen = generation()
+        if gen == self._generation:
             return
-        self._groups, self._plans = {}, {}
+        self._generation = gen
+        self.taps = list(self.reliability or self.rnd)
+        self._modules = [*self.reliability.values(), *self.rnd.values()]
+        self._pairs = pairs_of(self.reliability, self.rnd)
+        self._sizes = {t: e.in_features for t, e in (self.reliability or self.rnd).items()}
+        self._tensors = [t for m in self._modules for t in (*m.parameters(), *m.buffers())]
+        layers = [x for pr in self._pairs or () for x in (pr.est, pr.act, *pr.frozen, *pr.trained)]
+        signature = [id(x) for x in (*self._tensors, *self._modules, *layers)]  # all held here: ids stay unique
+        if signature != self._signature:
+            self._signature, self._watch = signature, None  # other networks or tensors: scoring's copies are rebuilt
+
+    def _sync(self) -> None:
+        """Scoring's copies, rebuilt when the structure changed or any parameter or buffer did (version or storage)."""
+        self._structure()
+        if self._watch is not None and not self._watch.changed():
+            return
+        if self._watch is None:
+            self._watch = TensorKey(self._tensors)
+            self._watch.changed()
+        self._layouts = {}
         self._untrained = any(int(e.updates_) == 0 for e in self.reliability.values())
         est0 = self._modules[0]
         self._dtype, self._device = est0.dtype, est0.device
         self._stats = self._standardisation()
-        self._key = key
         self.refreshes += 1
 
     def _standardisation(self) -> dict[str, Stats]:
@@ -276,56 +196,11 @@ class PackedEstimators:
         self._sync()
         if self._untrained or self._pairs is None:
             return None
-        raw = {t: features[t] for t in self.taps}
-        n = next(iter(raw.values())).shape[0]
-        stacked = n <= self.stack_rows and len(self.taps) > 1
-        xs = self._inputs(raw, self._stats)
-        if stacked:
-            xcat = torch.cat(list(xs.values()), 1)
-            _check_finite(xcat, raw)
-        else:
-            for t, x in xs.items():
-                _check_finite(x, {t: raw[t]})
-        groups = self._groups.get(stacked)
-        if groups is None:
-            widths = {t: x.shape[1] for t, x in xs.items()}
-            groups = self._groups[stacked] = [_ScoreGroup(p, t, widths, self._stats) for p, t in groups_of(self._pairs, self.taps, stacked)]
-        rel: dict[str, torch.Tensor] = {}
-        unc: dict[str, torch.Tensor] = {}
-        whole: list[torch.Tensor | None] = [None, None]  # a (T, N) block holding every tap, if one does
-        plan = self._plan(groups, gate) if stacked and len(groups) == 1 else None
-        for g in groups:
-            x = xcat if stacked else (xs[g.taps[0]] if len(g.taps) == 1 else torch.cat([xs[t] for t in g.taps], 1))
-            r, u = g.scores(x, factors=plan is None)
-            if plan is not None and r is not None:
-                plan.apply(r, x)
-            for i, (block, taps, dest) in enumerate(((r, g.rel_taps, rel), (u, g.unc_taps, unc))):
-                if block is not None:
-                    dest.update(zip(taps, block.unbind(0)))
-                    if len(taps) == len(self.taps):
-                        whole[i] = block
-        est = self.reliability[gate] if gate is not None and gate in self.reliability else None
-        if plan is None and est is not None and getattr(est, "far_decay", None) is not None and gate in self._stats:
-            factor = standardizer_of(est).factor(xs[gate])  # xs[gate] holds its z-scores
-            for t in rel:
-                if t != gate:
-                    rel[t].mul_(factor)  # in place: a view of its group's block, which stays consistent
-        for block, dest in zip(whole, (rel, unc)):
-            if len(dest) > 1:
-                dest[BOTH] = block.mean(0) if block is not None else torch.stack([dest[t] for t in self.taps if t in dest]).mean(0)
-        if not stacked:  # dict order as the unfused path: taps in order, then "both"
-            order = [*self.taps, BOTH]
-            rel, unc = {k: rel[k] for k in order if k in rel}, {k: unc[k] for k in order if k in unc}
-        return rel, unc
-
-    def _plan(self, groups: list[_ScoreGroup], gate: str | None) -> _FactorPlan | None:
-        """The factor plan of the one stacked group, cached with it, when its standardisers allow one."""
-        g = groups[0]
-        if not _plannable(g):
-            return None
-        if gate not in self._plans:
-            self._plans[gate] = _FactorPlan(g, g.w1.shape[1], gate)
-        return self._plans[gate]
+        stacked = len(self.taps) > 1 and features[self.taps[0]].shape[0] <= self.stack_rows
+        layout = self._layouts.get((stacked, gate))
+        if layout is None:
+            layout = self._layouts[(stacked, gate)] = Layout(self._pairs, self.taps, self._sizes, self._stats, stacked, gate, self._dtype, self._device)
+        return layout(features, _check_finite)
 
     def loss(self, features: Mapping[str, torch.Tensor], n: int) -> Terms | None:
         """Every estimator's differentiable loss terms, from one frozen and one trained pass per group.
@@ -339,9 +214,11 @@ class PackedEstimators:
         :return: ``(kind, tap) -> {"loss", ...}``, reliability first, taps in order, or
             ``None`` when a network cannot be packed.
         """
-        self._sync()
+        self._structure()
         if self._pairs is None:
             return None
+        est0 = self._modules[0]
+        self._dtype, self._device = est0.dtype, est0.device
         # z-scores only where the loss needs them (networks reading z, or the factor in the loss):
         # the default trains the paper's networks on the raw rows, exactly as the unfused loss
         needs = {pr.tap for pr in self._pairs if pr.kind == RELIABILITY and (pr.reads_z or pr.factor_in_loss)}
@@ -353,10 +230,6 @@ class PackedEstimators:
             out.update(_group_terms(pairs, taps, xs, n, stats))
         order = [(k, t) for k, ests in ((RELIABILITY, self.reliability), (RND, self.rnd)) for t in ests]
         return {k: out[k] for k in order}
-
-
-def _version(t: torch.Tensor) -> int:
-    return t._version
 
 
 def all_finite(x: torch.Tensor) -> bool:

@@ -147,9 +147,18 @@ class ReliabilityMonitor(nn.Module):
         self._scorer = PackedEstimators(self.reliability, self.rnd)
 
     # -- plumbing ----------------------------------------------------------------
+    def _policy_modules(self) -> list[nn.Module]:
+        """Every module of the policy: cached, re-listed when any module's children changed (one flat identity check)."""
+        cached = self.__dict__.get("_modules_of_policy")
+        if cached is not None and [c for m in cached[0] for c in m._modules.values()] == cached[1]:
+            return cached[0]
+        mods = list(self.policy.modules())
+        self.__dict__["_modules_of_policy"] = (mods, [c for m in mods for c in m._modules.values()])
+        return mods
+
     @contextlib.contextmanager
     def _eval_mode(self) -> Iterator[None]:
-        training = [m for m in self.policy.modules() if m.training]  # usually none while an agent collects
+        training = [m for m in self._policy_modules() if m.training]  # usually none while an agent collects
         for m in training:
             m.__dict__["training"] = False  # what eval() sets, without nn.Module.__setattr__'s lookups
         try:
@@ -205,8 +214,8 @@ class ReliabilityMonitor(nn.Module):
         dtype = p.dtype if obs.is_floating_point() and p.is_floating_point() else obs.dtype
         return obs if obs.device == p.device and obs.dtype == dtype else obs.to(device=p.device, dtype=dtype)
 
-    def _run(self, obs: Any) -> tuple[Any, dict[str, torch.Tensor]]:
-        if isinstance(obs, torch.Tensor) and obs.is_floating_point() and not all_finite(obs):
+    def _run(self, obs: Any, checked: bool = False) -> tuple[Any, dict[str, torch.Tensor]]:
+        if not checked and isinstance(obs, torch.Tensor) and obs.is_floating_point() and not all_finite(obs):
             raise ReliabilityInputError("observations contain NaN or inf; scores are undefined there")
         try:
             with self.taps.capture() as feats:
@@ -259,9 +268,20 @@ class ReliabilityMonitor(nn.Module):
         :return: the policy output with reliability (and RND uncertainty) per tap and ``"both"``.
         :raises ReliabilityInputError: on a non-floating, wrongly shaped or non-finite batch.
         """
-        with torch.no_grad(), self._eval_mode():
-            out, feats = self._run(self._to_policy(self._observations(obs)))
+        obs = self._observations(obs)
+        training = [m for m in self._policy_modules() if m.training]  # as _eval_mode, inlined: this runs per step
+        for m in training:
+            m.__dict__["training"] = False
+        grad = torch.is_grad_enabled()
+        try:
+            torch.set_grad_enabled(False)
+            x = self._to_policy(obs)
+            out, feats = self._run(x, checked=x is obs)  # _observations checked it (a cast may overflow)
             scores = self._score_features(feats)
+        finally:
+            torch.set_grad_enabled(grad)
+            for m in training:
+                m.__dict__["training"] = True
         scores.output = out
         return scores
 
