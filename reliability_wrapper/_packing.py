@@ -182,7 +182,8 @@ def distance(frozen: Layers, trained: Layers, pairs: int, p: torch.Tensor | floa
     parts = []
     for k, ((wf, bf), (wt, bt)) in enumerate(zip(frozen, trained)):
         for f, t in ((wf, wt), (bf, bt)):
-            f, t = (f[: pairs * rows], t[: pairs * rows]) if k == 0 else (f[:pairs], t[:pairs])
+            if pairs < (f.shape[0] // rows if k == 0 else f.shape[0]):
+                f, t = (f[: pairs * rows], t[: pairs * rows]) if k == 0 else (f[:pairs], t[:pairs])
             parts.append((t - f).reshape(pairs, -1))
     d = torch.cat(parts, 1).abs()
     return (d if isinstance(p, float) and p == 1.0 else d.pow(p)).sum(1)

@@ -18,6 +18,8 @@ from __future__ import annotations
 import contextlib
 import contextvars
 import math
+import operator
+import weakref
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from typing import Any
 
@@ -25,6 +27,8 @@ import torch
 from torch import nn
 
 from ._validation import ReliabilityInputError, ReliabilityUpdateError, as_batch, check_estimator_config
+from ._adam import step_all
+from ._staleness import generation
 from .networks import first_parameter
 
 #: Estimator constructors call this (re-exported name): every hyper-parameter checked up front.
@@ -37,67 +41,67 @@ _COVERED: contextvars.ContextVar[frozenset[int]] = contextvars.ContextVar("relia
 
 def _finite(tensors: list[torch.Tensor]) -> bool:
     """Whether every value of every tensor is finite: one fused max-abs over the list, one sync."""
-    tensors = [t.detach() for t in tensors if t.is_floating_point() and t.numel()]
+    tensors = [t for t in tensors if t.is_floating_point() and t.numel()]
     if not tensors:
         return True
     with torch.no_grad():
         return bool(torch.stack(torch._foreach_norm(tensors, math.inf)).isfinite().all())
 
 
+_dtype = operator.attrgetter("dtype")
+_BUFFERS: weakref.WeakKeyDictionary[nn.Module, tuple[int, list[torch.Tensor]]] = weakref.WeakKeyDictionary()
+
+#: per estimator: the identity and storage of the tensors last snapshotted, and their preallocated copies
+_COPIES: weakref.WeakKeyDictionary[nn.Module, tuple[tuple[int, ...], list[torch.Tensor]]] = weakref.WeakKeyDictionary()
+
+
 class _Snapshot:
     """Copies of an estimator's trained weights, optimiser state and buffers, restorable bit for bit.
 
-    The copies are packed into one flat tensor per dtype (one ``cat`` instead of a clone per
-    tensor: the snapshot is taken on every update). With ``copy=False`` it only lists the
-    tensors (for the finiteness check) and cannot restore: an enclosing :func:`restoring`
-    block holds the copies.
+    The copies live in buffers preallocated once per estimator (re-made when its tensors are
+    other objects or have other storage, e.g. after ``.to()``) and are filled by one
+    ``torch._foreach_copy_`` for every snapshot taken together (:func:`_take`): the snapshot
+    is taken on every update. The optimiser state's dicts are copied shallowly: its tensors
+    are the ones restored in place. With ``copy=False`` it only lists the tensors (for the
+    finiteness check) and cannot restore: an enclosing :func:`restoring` block holds the copies.
     """
 
     def __init__(self, est: PairEstimator, copy: bool = True) -> None:
         self.est = est
         self.params = [p for g in est.optimizer.param_groups for p in g["params"]]
-        self.buffers = list(est.buffers())  # updates_, running statistics, ...
+        self.buffers = _buffers(est)  # updates_, running statistics, ...
         self.copied = copy
         if not copy:
             return
         state = est.optimizer.state
-        self.keys = {id(p): list(state[p]) for p in self.params if p in state}
-        self.extra = {(id(p), k): v for p in self.params if p in state for k, v in state[p].items() if not isinstance(v, torch.Tensor)}
-        self.state_tensors = [v for p in self.params if p in state for v in state[p].values() if isinstance(v, torch.Tensor)]
-        self.tensors = [*(p.detach() for p in self.params), *self.state_tensors, *self.buffers]
-        groups: dict[tuple[torch.dtype, torch.device], list[torch.Tensor]] = {}
-        for t in self.tensors:
-            groups.setdefault((t.dtype, t.device), []).append(t)
-        self.packed = {key: torch.cat([t.reshape(-1) for t in ts]) for key, ts in groups.items()}
+        self.state = {p: dict(state[p]) for p in self.params if p in state}
+        self.tensors = [*self.params, *(v for st in self.state.values() for v in st.values() if isinstance(v, torch.Tensor)), *self.buffers]
+        key = (*map(id, self.tensors), *map(torch.Tensor.data_ptr, self.tensors), *map(torch.Tensor.size, self.tensors), *map(_dtype, self.tensors))
+        cached = _COPIES.get(est)
+        if cached is None or cached[0] != key:
+            cached = _COPIES[est] = (key, [torch.empty_like(t, requires_grad=False) for t in self.tensors])
+        self.copies = cached[1]
 
     def restore(self) -> None:
         if not self.copied:
             return
-        est = self.est
-        offsets = dict.fromkeys(self.packed, 0)
-        values = []
-        for t in self.tensors:
-            key = (t.dtype, t.device)
-            n = t.numel()
-            values.append(self.packed[key][offsets[key] : offsets[key] + n].view(t.shape).clone())
-            offsets[key] += n
-        k = len(self.params)
-        weights, state, buffers = values[:k], values[k : k + len(self.state_tensors)], values[k + len(self.state_tensors) :]
         with torch.no_grad():
-            for p, w in zip(self.params, weights):
-                p.copy_(w)
-            for b, v in zip(self.buffers, buffers):
-                b.copy_(v)
-        it = iter(state)
+            torch._foreach_copy_(self.tensors, self.copies)
+        state = self.est.optimizer.state
         for p in self.params:
-            keys = self.keys.get(id(p))
-            if keys is None:
-                est.optimizer.state.pop(p, None)
-                continue
-            est.optimizer.state[p] = {
-                key: self.extra[(id(p), key)] if (id(p), key) in self.extra else next(it) for key in keys
-            }
-        est.optimizer.zero_grad(set_to_none=True)
+            if p in self.state:
+                state[p] = dict(self.state[p])
+            else:
+                state.pop(p, None)
+        self.est.optimizer.zero_grad(set_to_none=True)
+
+
+def _take(snaps: Sequence[_Snapshot]) -> None:
+    """Fill the copies of every snapshot in one foreach operation."""
+    dst = [c for s in snaps if s.copied for c in s.copies]
+    if dst:
+        with torch.no_grad():
+            torch._foreach_copy_(dst, [t for s in snaps if s.copied for t in s.tensors])
 
 
 class _Watch:
@@ -105,7 +109,16 @@ class _Watch:
 
     def __init__(self, est: PairEstimator) -> None:
         self.params = [p for g in est.optimizer.param_groups for p in g["params"]]
-        self.buffers = list(est.buffers())
+        self.buffers = _buffers(est)
+
+
+def _buffers(est: nn.Module) -> list[torch.Tensor]:
+    """``list(est.buffers())``, re-listed only when a module, parameter or buffer was assigned since."""
+    gen = generation()
+    cached = _BUFFERS.get(est)
+    if cached is None or cached[0] != gen:
+        cached = _BUFFERS[est] = (gen, list(est.buffers()))
+    return cached[1]
 
 
 @contextlib.contextmanager
@@ -118,6 +131,7 @@ def restoring(estimators: Iterable[PairEstimator]) -> Iterator[None]:
     :param estimators: every estimator the block may change.
     """
     snaps = [_Snapshot(est) for est in estimators]
+    _take(snaps)
     token = _COVERED.set(_COVERED.get() | {id(s.est) for s in snaps})
     try:
         yield
@@ -143,6 +157,7 @@ def guarded_update(est: PairEstimator, compute: Callable[[], dict[str, torch.Ten
         state or buffers after the step are not finite; the estimator is then exactly as before.
     """
     snap = _Snapshot(est, copy=id(est) not in _COVERED.get())
+    _take([snap])
     try:
         return _step(est, compute(), snap)
     except BaseException:
@@ -179,6 +194,8 @@ def train_step(
     :raises ReliabilityUpdateError: on a refused step; every estimator is then unchanged.
     """
     snaps = [_Snapshot(est) if restore else _Watch(est) for est, _ in steps]
+    if restore:
+        _take(snaps)
     names = list(names) if names is not None else [f"{type(est).__name__}.{est.trained_name}" for est, _ in steps]
     try:
         return _steps(steps, snaps, names)
@@ -190,7 +207,8 @@ def train_step(
 
 
 def _steps(steps: Sequence[tuple[PairEstimator, Mapping[str, torch.Tensor]]], snaps: Sequence[_Snapshot | _Watch], names: list[str]) -> list[dict[str, float]]:
-    flat = torch.stack([v.detach().reshape(()).double() for _, terms in steps for v in terms.values()]).tolist()
+    with torch.no_grad():
+        flat = torch.stack([v if v.dim() == 0 else v.reshape(()) for _, terms in steps for v in terms.values()]).tolist()
     values, i = [], 0
     for _, terms in steps:
         values.append(dict(zip(terms, flat[i : i + len(terms)])))
@@ -207,11 +225,15 @@ def _steps(steps: Sequence[tuple[PairEstimator, Mapping[str, torch.Tensor]]], sn
         est.optimizer.zero_grad(set_to_none=True)
     losses = [terms["loss"] for _, terms in steps]
     (losses[0] if len(losses) == 1 else torch.stack(losses).sum()).backward()
-    for est, name in zip(ests, names):
+    try:
+        rest = step_all([est.optimizer for est in ests])  # one fused kernel for every plain Adam (bit for bit its step())
+    except RuntimeError as exc:
+        raise ReliabilityUpdateError(f"{names[0]}: the optimiser step failed ({exc}); {unchanged}; {hint}") from exc
+    for i in rest:
         try:
-            est.optimizer.step()
+            ests[i].optimizer.step()
         except RuntimeError as exc:  # e.g. a step size that overflows the parameters' dtype
-            raise ReliabilityUpdateError(f"{name}: the optimiser step failed ({exc}); {unchanged}; {hint}") from exc
+            raise ReliabilityUpdateError(f"{names[i]}: the optimiser step failed ({exc}); {unchanged}; {hint}") from exc
     # One check after the step covers non-finite gradients too (they make the step non-finite);
     # the first moment stays finite whenever gradients, weights and second moments are.
     def watched(est: PairEstimator, snap: _Snapshot | _Watch) -> list[torch.Tensor]:

@@ -6,7 +6,8 @@ Two things can make a cache stale:
   ...``, ``seq[0] = nn.Linear(...)``, ``load_state_dict(assign=True)``, a buffer
   replaced). :func:`generation` is a process-wide counter that torch's module,
   parameter and buffer registration hooks bump (one integer increment per registration,
-  installed once, returning nothing, so no registration is changed);
+  installed once, returning nothing, so no registration is changed; re-assigning the
+  object already there, as ``self.count += 1`` on a buffer does, is no change);
 - the *values*: an in-place change (an optimiser step, ``load_state_dict``, ``copy_``
   under ``torch.no_grad()``, running statistics) bumps a tensor's version counter, and
   ``p.data = ...`` (also what ``.to()`` does) changes its storage. :class:`TensorKey`
@@ -23,26 +24,36 @@ import torch
 from torch.nn.modules import module as _module
 
 _GENERATION = [0]
+_MISSING = object()
 _HANDLES: list[Any] = []
 _version = operator.attrgetter("_version")
 _data_ptr = torch.Tensor.data_ptr
 
 
-def _bump(*_: Any) -> None:
-    _GENERATION[0] += 1
+def _bump_module(module: Any, name: str, value: Any) -> None:
+    if module.__dict__.get("_modules", {}).get(name, _MISSING) is not value:
+        _GENERATION[0] += 1
+
+
+def _bump_parameter(module: Any, name: str, value: Any) -> None:
+    if module.__dict__.get("_parameters", {}).get(name, _MISSING) is not value:
+        _GENERATION[0] += 1
+
+
+def _bump_buffer(module: Any, name: str, value: Any) -> None:
+    # ``self.count += 1`` on a buffer re-assigns the same tensor: not a change of structure
+    if module.__dict__.get("_buffers", {}).get(name, _MISSING) is not value:
+        _GENERATION[0] += 1
 
 
 def generation() -> int:
     """A counter that grows whenever any module, parameter or buffer is assigned (process-wide)."""
     if not _HANDLES:
-        _HANDLES.extend(
-            register(_bump)
-            for register in (
-                _module.register_module_module_registration_hook,
-                _module.register_module_parameter_registration_hook,
-                _module.register_module_buffer_registration_hook,
-            )
-        )
+        _HANDLES.extend((
+            _module.register_module_module_registration_hook(_bump_module),
+            _module.register_module_parameter_registration_hook(_bump_parameter),
+            _module.register_module_buffer_registration_hook(_bump_buffer),
+        ))
     return _GENERATION[0]
 
 

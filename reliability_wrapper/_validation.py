@@ -82,13 +82,15 @@ def as_batch(
         raise ReliabilityInputError(
             f"{name}: expected {features} features per row, got {x.shape[1]} (shape {tuple(x.shape)})"
         )
-    finite = torch.isfinite(x).all(dim=1)
-    if not bool(finite.all()):
-        bad = int((~finite).sum())
-        raise ReliabilityInputError(
-            f"{name}: {bad} of {x.shape[0]} rows contain NaN or inf (first bad row: "
-            f"{int((~finite).nonzero()[0])}); scores are undefined there"
-        )
+    # a finite sum proves every value finite (NaN and inf propagate): one cheap reduction first
+    if not (x.numel() and math.isfinite(float(x.sum()))):
+        finite = torch.isfinite(x).all(dim=1)
+        if not bool(finite.all()):
+            bad = int((~finite).sum())
+            raise ReliabilityInputError(
+                f"{name}: {bad} of {x.shape[0]} rows contain NaN or inf (first bad row: "
+                f"{int((~finite).nonzero()[0])}); scores are undefined there"
+            )
     if x.dtype != dtype:
         # A finite float64 beyond float32's range would become inf: saturate instead.
         limit = torch.finfo(dtype).max

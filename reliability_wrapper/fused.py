@@ -159,10 +159,14 @@ class PackedEstimators:
         self._stats = self._standardisation()
         self.refreshes += 1
 
-    def _standardisation(self) -> dict[str, Stats]:
-        """Tap -> ``(mean, std)`` of its reliability estimator's running standardisation, if it has one."""
+    def _standardisation(self, taps: Any = None) -> dict[str, Stats]:
+        """Tap -> ``(mean, std)`` of its reliability estimator's running standardisation, if it has one (of ``taps`` only, if given)."""
         with torch.no_grad():
-            return {t: (s.mean.detach().clone(), s.std().detach()) for t, e in self.reliability.items() if (s := standardizer_of(e)) is not None}
+            return {
+                t: (s.mean.detach().clone(), s.std().detach())
+                for t, e in self.reliability.items()
+                if (taps is None or t in taps) and (s := standardizer_of(e)) is not None
+            }
 
     def _inputs(self, features: Mapping[str, torch.Tensor], stats: Mapping[str, Stats]) -> dict[str, torch.Tensor]:
         """Validated ``(N, width)`` features per tap, standardised where the tap has a standardisation."""
@@ -222,7 +226,7 @@ class PackedEstimators:
         # z-scores only where the loss needs them (networks reading z, or the factor in the loss):
         # the default trains the paper's networks on the raw rows, exactly as the unfused loss
         needs = {pr.tap for pr in self._pairs if pr.kind == RELIABILITY and (pr.reads_z or pr.factor_in_loss)}
-        stats = {t: st for t, st in self._standardisation().items() if t in needs}
+        stats = self._standardisation(needs)
         xs = self._inputs({t: features[t] for t in self.taps}, stats)
         rows = next(iter(xs.values())).shape[0]
         out: Terms = {}
