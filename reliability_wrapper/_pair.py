@@ -221,8 +221,9 @@ def _steps(steps: Sequence[tuple[PairEstimator, Mapping[str, torch.Tensor]]], sn
                 f"{name}: the loss is {vals['loss']} on this batch (its values overflow the network); {unchanged}; {hint}"
             )
     ests = [est for est, _ in steps]
-    for est in ests:
-        est.optimizer.zero_grad(set_to_none=True)
+    for snap in snaps:
+        for p in snap.params:  # what optimizer.zero_grad(set_to_none=True) does, without its wrappers
+            p.grad = None
     losses = [terms["loss"] for _, terms in steps]
     (losses[0] if len(losses) == 1 else torch.stack(losses).sum()).backward()
     try:

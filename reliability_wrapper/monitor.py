@@ -288,9 +288,13 @@ class ReliabilityMonitor(nn.Module):
     # -- training ----------------------------------------------------------------
     def features(self, obs: torch.Tensor) -> dict[str, torch.Tensor]:
         """Tap features of ``obs`` from the policy's current weights (eval mode, no grad)."""
-        obs = self._observations(obs)
+        return self._features(self._observations(obs))
+
+    def _features(self, obs: torch.Tensor) -> dict[str, torch.Tensor]:
+        """:meth:`features` of a batch :meth:`_observations` (or :meth:`_draw`) already checked."""
         with torch.no_grad(), self._eval_mode():
-            return {k: _flatten(v) for k, v in self._run(self._to_policy(obs))[1].items()}
+            x = self._to_policy(obs)
+            return {k: _flatten(v) for k, v in self._run(x, checked=x is obs)[1].items()}
 
     def irrelevant_like(self, obs: torch.Tensor) -> torch.Tensor:
         """As many sampler draws as ``obs`` has rows (monitor's generator), on its device and dtype."""
@@ -305,12 +309,14 @@ class ReliabilityMonitor(nn.Module):
         """
         obs = self._observations(obs, train=True)
         if irrelevant is not None:
-            irrelevant = self._observations(irrelevant, "irrelevant", train=True).to(device=obs.device, dtype=obs.dtype)
+            irrelevant = self._observations(irrelevant, "irrelevant", train=True)
         observe(self.sampler, obs)  # samplers fitted to the trained observations (ShellSampler)
         if irrelevant is None:
-            irrelevant = self.irrelevant_like(obs)
+            irrelevant = self._draw(obs.shape[0], self.generator)
+        narrowed = irrelevant.dtype.itemsize > obs.dtype.itemsize  # a cast that may overflow: check again
         n = obs.shape[0]
-        feats = self.features(torch.cat([obs, irrelevant]))
+        both = torch.cat([obs, irrelevant.to(device=obs.device, dtype=obs.dtype)])
+        feats = self.features(both) if narrowed else self._features(both)  # both halves checked already
         for tap, est in self.reliability.items():
             with _naming(flat_key(RELIABILITY, tap)):
                 est.observe(est._check_train(feats[tap][:n], "trained"))  # running statistics (no gradient)
