@@ -229,7 +229,7 @@ def param_bytes(*modules: nn.Module) -> int:
 
 def stacked_bytes(scorer: PackedEstimators) -> int:
     """Bytes of the fused path's stacked weight copies."""
-    groups = [g for gs in scorer._groups.values() for g in gs]
+    groups = [g for layout in scorer._layouts.values() for g in layout.groups]
     return sum(t.numel() * t.element_size() for g in groups for t in g.tensors())
 
 

@@ -49,7 +49,7 @@ def _finite(tensors: list[torch.Tensor]) -> bool:
 
 
 _dtype = operator.attrgetter("dtype")
-_BUFFERS: weakref.WeakKeyDictionary[nn.Module, tuple[int, list[torch.Tensor]]] = weakref.WeakKeyDictionary()
+_BUFFERS: weakref.WeakKeyDictionary[nn.Module, tuple[int, list[tuple[nn.Module, str]], list[torch.Tensor]]] = weakref.WeakKeyDictionary()
 
 #: per estimator: the identity and storage of the tensors last snapshotted, and their preallocated copies
 _COPIES: weakref.WeakKeyDictionary[nn.Module, tuple[tuple[int, ...], list[torch.Tensor]]] = weakref.WeakKeyDictionary()
@@ -113,12 +113,13 @@ class _Watch:
 
 
 def _buffers(est: nn.Module) -> list[torch.Tensor]:
-    """``list(est.buffers())``, re-listed only when a module, parameter or buffer was assigned since."""
+    """``list(est.buffers())``, re-listed when a module was assigned since or a buffer is another object (``.to()``)."""
     gen = generation()
     cached = _BUFFERS.get(est)
-    if cached is None or cached[0] != gen:
-        cached = _BUFFERS[est] = (gen, list(est.buffers()))
-    return cached[1]
+    if cached is None or cached[0] != gen or any(m._buffers.get(n) is not t for (m, n), t in zip(cached[1], cached[2])):
+        where = [(m, n) for m in est.modules() for n, b in m._buffers.items() if b is not None]
+        cached = _BUFFERS[est] = (gen, where, [m._buffers[n] for m, n in where])
+    return cached[2]
 
 
 @contextlib.contextmanager

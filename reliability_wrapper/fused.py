@@ -27,11 +27,15 @@ Small batches are bound by dispatch, so up to ``stack_rows`` (512) rows all taps
 through one group (layer 0 block-diagonal over the concatenated taps: wasted
 multiply-adds, fewer operations); larger batches use one group per tap.
 
-Staying in sync. Scoring's packed weights are copies, rebuilt lazily whenever any
-parameter's or buffer's version counter or storage changes (an optimiser step,
-``load_state_dict``, ``.to()``, ``p.data = ...``, running statistics), so the packed path
-sees every update and checkpoints need nothing new. Training packs afresh each step
-(differentiably, from the parameters themselves).
+Staying in sync. Scoring's packed weights, far-state factor matrices and layouts
+(:class:`~reliability_wrapper._scoring.Layout`) are copies cached between calls and
+rebuilt lazily when the estimators change (:mod:`~reliability_wrapper._staleness`): any
+parameter's or buffer's version counter or storage moving (an optimiser step,
+``load_state_dict``, an in-place change under ``torch.no_grad()``, ``.to()``,
+``p.data = ...``, running statistics), or any module, parameter or buffer being assigned
+(a replaced network, layer or buffer, ``load_state_dict(assign=True)``). Checking costs
+two C-level passes over the version counters and storages per call. Training packs
+afresh each step (differentiably, from the parameters themselves).
 
 Exact zero. The scoring pass's concatenated products may round the two networks of a
 pair differently, so while any reliability estimator has ``updates_ == 0`` the scorer
@@ -149,6 +153,8 @@ class PackedEstimators:
         self._structure()
         if self._watch is not None and not self._watch.changed():
             return
+        self._generation = -1  # values moved: re-list the tensors too (``.to()`` replaces buffers unregistered)
+        self._structure()
         if self._watch is None:
             self._watch = TensorKey(self._tensors)
             self._watch.changed()

@@ -8,7 +8,7 @@ import pytest
 import torch
 from torch import nn
 
-from reliability_wrapper import BoxSampler, ReliabilityMonitor, input_of
+from reliability_wrapper import BoxSampler, ReliabilityInputError, ReliabilityMonitor, input_of
 
 torch.set_num_threads(1)
 
@@ -147,3 +147,19 @@ def test_a_module_added_to_the_policy_later_is_scored_in_eval_mode() -> None:
     a, b = m.score(obs), m.score(obs)
     torch.testing.assert_close(a.output, b.output, rtol=0, atol=0)
     assert pol[1].training
+
+
+def test_a_dtype_change_is_seen_by_scoring_and_by_the_guard() -> None:
+    m = trained_monitor()
+    obs = torch.randn(6, 6, dtype=torch.float64)
+    m.score(obs.float())
+    m.double()  # buffers are replaced without registration, parameters get new storage
+    m.policy.double()
+    assert_matches_unfused(m, obs)
+    est = m.reliability["input"]
+    est.standardizer.mean.add_(0.25)  # a buffer of the new dtype, changed in place: seen
+    assert_matches_unfused(m, obs)
+    before = {k: v.clone() for k, v in est.state_dict().items()}
+    with pytest.raises(ReliabilityInputError):  # folded into the new buffers first, then refused: restored
+        m.update(torch.full((8, 6), 1e200, dtype=torch.float64))
+    assert all(torch.equal(before[k], v) for k, v in est.state_dict().items())  # the new buffers were restored

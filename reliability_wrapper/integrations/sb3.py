@@ -189,8 +189,9 @@ class ReliabilityCallback(BaseCallback):
     ``skipped_updates``, and the first one raises a ``RuntimeWarning``.
 
     :param monitor: the monitor built on this agent (see :func:`make_monitor`).
-    :param train_freq: timesteps between updates. The defaults (64 and batch 256) train 781
-        updates over a 50,000-step run and keep ``learn()`` within the overheads measured by
+    :param train_freq: timesteps between updates. The defaults (80 and batch 256) train 625
+        updates over a 50,000-step run (600 or more matter for quality,
+        ``docs/reliability_quality.md``) and keep ``learn()`` within the overheads measured by
         ``benchmarks/sb3_callback_overhead.py`` (``docs/performance.md``).
     :param batch_size: observations per update (the paper: 1024; 256 by default, see above).
     :param gradient_steps: updates each time.
@@ -201,7 +202,7 @@ class ReliabilityCallback(BaseCallback):
     def __init__(
         self,
         monitor: ReliabilityMonitor,
-        train_freq: int = 64,
+        train_freq: int = 80,
         batch_size: int = 256,
         gradient_steps: int = 1,
         learning_starts: int = 0,
