@@ -19,6 +19,7 @@ from ._validation import ReliabilityInputError
 from .estimator import ReliabilityEstimator
 from .keys import BOTH, INPUT, RELIABILITY, RND, flat_key, term_key
 from ._pair import restoring, train_step
+from ._eval import EvalMode, ModuleList
 from .fused import PackedEstimators, all_finite
 from .rnd import RNDEstimator
 from .samplers import as_sampler, draw, observe
@@ -122,6 +123,7 @@ class ReliabilityMonitor(nn.Module):
         self.seed = int(seed)
         self.generator = torch.Generator().manual_seed(self.seed)
         object.__setattr__(self, "_first_param", next(policy.parameters(), None))
+        object.__setattr__(self, "_policy_modules", ModuleList(policy))
         self.taps = TapSet(taps if taps is not None else {"input": input_of(policy)}).attach()
         try:
             probe = example if example is not None else self._draw(2, torch.Generator().manual_seed(self.seed))
@@ -147,25 +149,8 @@ class ReliabilityMonitor(nn.Module):
         self._scorer = PackedEstimators(self.reliability, self.rnd)
 
     # -- plumbing ----------------------------------------------------------------
-    def _policy_modules(self) -> list[nn.Module]:
-        """Every module of the policy: cached, re-listed when any module's children changed (one flat identity check)."""
-        cached = self.__dict__.get("_modules_of_policy")
-        if cached is not None and [c for m in cached[0] for c in m._modules.values()] == cached[1]:
-            return cached[0]
-        mods = list(self.policy.modules())
-        self.__dict__["_modules_of_policy"] = (mods, [c for m in mods for c in m._modules.values()])
-        return mods
-
-    @contextlib.contextmanager
-    def _eval_mode(self) -> Iterator[None]:
-        training = [m for m in self._policy_modules() if m.training]  # usually none while an agent collects
-        for m in training:
-            m.__dict__["training"] = False  # what eval() sets, without nn.Module.__setattr__'s lookups
-        try:
-            yield
-        finally:
-            for m in training:
-                m.__dict__["training"] = True
+    def _eval_mode(self) -> EvalMode:
+        return EvalMode(self._policy_modules)
 
     def _draw(self, n: int, generator: torch.Generator) -> torch.Tensor:
         """``n`` sampler draws, checked: a sampler's NaN is the sampler's fault, not the caller's."""
@@ -269,19 +254,10 @@ class ReliabilityMonitor(nn.Module):
         :raises ReliabilityInputError: on a non-floating, wrongly shaped or non-finite batch.
         """
         obs = self._observations(obs)
-        training = [m for m in self._policy_modules() if m.training]  # as _eval_mode, inlined: this runs per step
-        for m in training:
-            m.__dict__["training"] = False
-        grad = torch.is_grad_enabled()
-        try:
-            torch.set_grad_enabled(False)
+        with torch.no_grad(), self._eval_mode():
             x = self._to_policy(obs)
             out, feats = self._run(x, checked=x is obs)  # _observations checked it (a cast may overflow)
             scores = self._score_features(feats)
-        finally:
-            torch.set_grad_enabled(grad)
-            for m in training:
-                m.__dict__["training"] = True
         scores.output = out
         return scores
 

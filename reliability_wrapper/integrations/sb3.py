@@ -34,6 +34,8 @@ try:
     from stable_baselines3.common.base_class import BaseAlgorithm
     from stable_baselines3.common.buffers import ReplayBuffer, RolloutBuffer
     from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.utils import is_vectorized_observation
+    from gymnasium import spaces
 except ImportError as exc:  # pragma: no cover - exercised only without SB3
     raise ImportError(
         "reliability_wrapper.integrations.sb3 needs stable-baselines3: pip install 'reliability-wrapper[sb3]'"
@@ -338,8 +340,16 @@ class ReliableModel:
             trustworthy) and ``info["rnd"][tap]`` (RND, higher = less known), each
             ``(n_envs,)`` for a batch and a 0-d array for a single observation.
         """
-        obs_tensor, vectorized = self.model.policy.obs_to_tensor(observation)
-        if isinstance(obs_tensor, torch.Tensor) and obs_tensor.is_floating_point() and not bool(torch.isfinite(obs_tensor).all()):
+        space = self.model.observation_space
+        if isinstance(observation, np.ndarray) and observation.dtype.kind == "f" and isinstance(space, spaces.Box) and space.dtype.kind == "f":
+            # a float Box: what obs_to_tensor would tell, without converting twice (model.predict converts)
+            obs_tensor, vectorized = None, is_vectorized_observation(observation, space)
+            finite = bool(np.isfinite(observation).all())
+        else:
+            obs_tensor, vectorized = self.model.policy.obs_to_tensor(observation)
+            finite = not (isinstance(obs_tensor, torch.Tensor) and obs_tensor.is_floating_point() and not bool(torch.isfinite(obs_tensor).all()))
+        if not finite:
+            obs_tensor = self.model.policy.obs_to_tensor(observation)[0]
             bad = int((~torch.isfinite(obs_tensor.reshape(len(obs_tensor), -1)).all(1)).sum())
             raise ReliabilityInputError(
                 f"observation: {bad} of {len(obs_tensor)} rows contain NaN or inf; the agent's action and its "
@@ -347,7 +357,7 @@ class ReliableModel:
             )
         if isinstance(self.model, DQN) and not deterministic:
             action, state = self.model.predict(observation, state, episode_start, deterministic)
-            scores = self.monitor.score(obs_tensor)
+            scores = self.monitor.score(obs_tensor if obs_tensor is not None else self.model.policy.obs_to_tensor(observation)[0])
         else:
             with self.monitor.capture() as feats:
                 action, state = self.model.predict(observation, state, episode_start, deterministic)
