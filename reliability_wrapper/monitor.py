@@ -19,6 +19,7 @@ from ._validation import ReliabilityInputError
 from .estimator import ReliabilityEstimator
 from .keys import BOTH, INPUT, RELIABILITY, RND, flat_key, term_key
 from ._pair import restoring, train_step
+from ._eval import EvalMode, ModuleList
 from .fused import PackedEstimators, all_finite
 from .rnd import RNDEstimator
 from .samplers import as_sampler, draw, observe
@@ -122,6 +123,7 @@ class ReliabilityMonitor(nn.Module):
         self.seed = int(seed)
         self.generator = torch.Generator().manual_seed(self.seed)
         object.__setattr__(self, "_first_param", next(policy.parameters(), None))
+        object.__setattr__(self, "_policy_modules", ModuleList(policy))
         self.taps = TapSet(taps if taps is not None else {"input": input_of(policy)}).attach()
         try:
             probe = example if example is not None else self._draw(2, torch.Generator().manual_seed(self.seed))
@@ -147,16 +149,8 @@ class ReliabilityMonitor(nn.Module):
         self._scorer = PackedEstimators(self.reliability, self.rnd)
 
     # -- plumbing ----------------------------------------------------------------
-    @contextlib.contextmanager
-    def _eval_mode(self) -> Iterator[None]:
-        training = [m for m in self.policy.modules() if m.training]  # usually none while an agent collects
-        for m in training:
-            m.__dict__["training"] = False  # what eval() sets, without nn.Module.__setattr__'s lookups
-        try:
-            yield
-        finally:
-            for m in training:
-                m.__dict__["training"] = True
+    def _eval_mode(self) -> EvalMode:
+        return EvalMode(self._policy_modules)
 
     def _draw(self, n: int, generator: torch.Generator) -> torch.Tensor:
         """``n`` sampler draws, checked: a sampler's NaN is the sampler's fault, not the caller's."""
@@ -205,8 +199,8 @@ class ReliabilityMonitor(nn.Module):
         dtype = p.dtype if obs.is_floating_point() and p.is_floating_point() else obs.dtype
         return obs if obs.device == p.device and obs.dtype == dtype else obs.to(device=p.device, dtype=dtype)
 
-    def _run(self, obs: Any) -> tuple[Any, dict[str, torch.Tensor]]:
-        if isinstance(obs, torch.Tensor) and obs.is_floating_point() and not all_finite(obs):
+    def _run(self, obs: Any, checked: bool = False) -> tuple[Any, dict[str, torch.Tensor]]:
+        if not checked and isinstance(obs, torch.Tensor) and obs.is_floating_point() and not all_finite(obs):
             raise ReliabilityInputError("observations contain NaN or inf; scores are undefined there")
         try:
             with self.taps.capture() as feats:
@@ -259,8 +253,10 @@ class ReliabilityMonitor(nn.Module):
         :return: the policy output with reliability (and RND uncertainty) per tap and ``"both"``.
         :raises ReliabilityInputError: on a non-floating, wrongly shaped or non-finite batch.
         """
+        obs = self._observations(obs)
         with torch.no_grad(), self._eval_mode():
-            out, feats = self._run(self._to_policy(self._observations(obs)))
+            x = self._to_policy(obs)
+            out, feats = self._run(x, checked=x is obs)  # _observations checked it (a cast may overflow)
             scores = self._score_features(feats)
         scores.output = out
         return scores
@@ -268,9 +264,13 @@ class ReliabilityMonitor(nn.Module):
     # -- training ----------------------------------------------------------------
     def features(self, obs: torch.Tensor) -> dict[str, torch.Tensor]:
         """Tap features of ``obs`` from the policy's current weights (eval mode, no grad)."""
-        obs = self._observations(obs)
+        return self._features(self._observations(obs))
+
+    def _features(self, obs: torch.Tensor) -> dict[str, torch.Tensor]:
+        """:meth:`features` of a batch :meth:`_observations` (or :meth:`_draw`) already checked."""
         with torch.no_grad(), self._eval_mode():
-            return {k: _flatten(v) for k, v in self._run(self._to_policy(obs))[1].items()}
+            x = self._to_policy(obs)
+            return {k: _flatten(v) for k, v in self._run(x, checked=x is obs)[1].items()}
 
     def irrelevant_like(self, obs: torch.Tensor) -> torch.Tensor:
         """As many sampler draws as ``obs`` has rows (monitor's generator), on its device and dtype."""
@@ -285,12 +285,14 @@ class ReliabilityMonitor(nn.Module):
         """
         obs = self._observations(obs, train=True)
         if irrelevant is not None:
-            irrelevant = self._observations(irrelevant, "irrelevant", train=True).to(device=obs.device, dtype=obs.dtype)
+            irrelevant = self._observations(irrelevant, "irrelevant", train=True)
         observe(self.sampler, obs)  # samplers fitted to the trained observations (ShellSampler)
         if irrelevant is None:
-            irrelevant = self.irrelevant_like(obs)
+            irrelevant = self._draw(obs.shape[0], self.generator)
+        narrowed = irrelevant.dtype.itemsize > obs.dtype.itemsize  # a cast that may overflow: check again
         n = obs.shape[0]
-        feats = self.features(torch.cat([obs, irrelevant]))
+        both = torch.cat([obs, irrelevant.to(device=obs.device, dtype=obs.dtype)])
+        feats = self.features(both) if narrowed else self._features(both)  # both halves checked already
         for tap, est in self.reliability.items():
             with _naming(flat_key(RELIABILITY, tap)):
                 est.observe(est._check_train(feats[tap][:n], "trained"))  # running statistics (no gradient)
