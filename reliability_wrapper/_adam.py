@@ -18,6 +18,8 @@ import torch
 from torch.optim import optimizer as _optimizer
 
 _FLAGS = ("amsgrad", "maximize", "capturable", "differentiable", "foreach")
+_KERNELS = all(hasattr(torch, k) for k in ("_fused_adam_", "_fused_adamw_"))
+"""torch's fused Adam kernels are private: without them every optimiser takes its own ``step()``."""
 
 
 def _plain(opt: torch.optim.Optimizer) -> list[torch.Tensor] | None:
@@ -41,7 +43,7 @@ def step_all(optimizers: Sequence[torch.optim.Optimizer]) -> list[int]:
     :param optimizers: the optimisers to step (each exactly once).
     :return: the indices of those not stepped here (the caller calls their ``step()``).
     """
-    if _optimizer._global_optimizer_pre_hooks or _optimizer._global_optimizer_post_hooks:
+    if not _KERNELS or _optimizer._global_optimizer_pre_hooks or _optimizer._global_optimizer_post_hooks:
         return list(range(len(optimizers)))
     batches: dict[tuple[Any, ...], list[list[torch.Tensor]]] = {}
     rest = []
