@@ -104,6 +104,19 @@ class AdamL1(torch.optim.Adam):
         return super().step(closure)
 
 
+def set_tail_quantile(mon: ReliabilityMonitor, quantile: float) -> None:
+    """Make every reliability estimator's far-state ``tail`` the running ``quantile`` of ``m`` (a study knob).
+
+    Only the quantile the running statistics track changes (``RunningStandardizer.quantile``);
+    the networks, the loss and the factor's formula stay the library's. Call it before training.
+    """
+    if not 0 < quantile <= 1:
+        raise ValueError(f"tail quantile must be in (0, 1], got {quantile}")
+    for est in mon.reliability.values():
+        if getattr(est, "standardizer", None) is not None:
+            est.standardizer.quantile = float(quantile)
+
+
 def q_values(output: Any) -> torch.Tensor:
     """Q-values from a monitor's output: SB3 gives the tensor, TorchRL a TensorDict."""
     return output if isinstance(output, torch.Tensor) else output["action_value"]

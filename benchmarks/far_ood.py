@@ -38,7 +38,7 @@ import numpy as np
 import torch
 
 import far_agents
-from common import cli
+from common import cli, set_tail_quantile
 from reliability_wrapper import BoxSampler, ReliabilityMonitor
 from reliability_wrapper.integrations.mlflow import DEFAULT_TRACKING_URI, RunLogger
 from reliability_wrapper.metrics import auroc
@@ -54,7 +54,9 @@ LIMIT_MEAN, LIMIT_AUROC = 0.05, 0.99
 
 #: Estimator designs: keyword arguments of ReliabilityEstimator, plus two of the monitor:
 #: "sampler" ("box": uniform on the observation box, bounded spaces only) and "input_factor"
-#: (the input tap's far-state factor on every tap; on by default). "default" is the library's:
+#: (the input tap's far-state factor on every tap; on by default), and "tail_quantile" (which running
+#: quantile of the trained rows' mean squared z-score the factor's ``tail`` tracks; 0.99 by default,
+#: 1.0 = the running batch maximum). "default" is the library's:
 #: the paper's networks on raw inputs, the far-state factor on every tap's score (not in the
 #: loss) and the input tap's on all taps.
 DESIGNS: dict[str, dict[str, Any]] = {
@@ -65,8 +67,10 @@ DESIGNS: dict[str, dict[str, Any]] = {
     "z+gausswave": {"standardize": True, "far_decay": None, "activation": "gausswave", "later_bias": False},
     "z+factor_in_loss": {"standardize": True, "far_in_loss": True},
     "z+factor_in_loss+gausswave": {"standardize": True, "far_in_loss": True, "activation": "gausswave", "later_bias": False},
+    "default+tail_q0.999": {"tail_quantile": 0.999},
+    "default+tail_max": {"tail_quantile": 1.0},
 }
-MONITOR_KEYS = ("sampler", "input_factor")
+MONITOR_KEYS = ("sampler", "input_factor", "tail_quantile")
 
 
 @dataclass
@@ -154,6 +158,8 @@ def run_design(cfg: Config, agent: far_agents.Trained, design: dict[str, Any], s
         return None
     mon = agent.monitor(sampler, {k: v for k, v in design.items() if k not in MONITOR_KEYS}, seed)
     mon.input_factor = design.get("input_factor", True)
+    if "tail_quantile" in design:
+        set_tail_quantile(mon, design["tail_quantile"])
     rng = np.random.default_rng([seed, 11])
     untrained = scores(mon, agent.obs[rng.integers(0, len(agent.obs), cfg.scored)])
     t0 = time.perf_counter()

@@ -2,6 +2,7 @@
 
     python benchmarks/reliability_quality.py          # 3 seeds, the whole study (about 10 minutes on 2 cores)
     python benchmarks/reliability_quality.py --quick  # tiny budgets, 2 seeds, 2 settings (under 1 minute)
+    python benchmarks/reliability_quality.py --seeds 6 --settings size=8-8x4 size=8-8x4+paper_estimator  # the factor's cost, paired
     python benchmarks/reliability_quality.py --workers 2           # independent jobs on 2 processes
     python benchmarks/reliability_quality.py --ray 127.0.0.1:6379  # ... or as tasks on a Ray cluster
 
@@ -41,11 +42,9 @@ from reliability_wrapper.integrations.mlflow import DEFAULT_TRACKING_URI, RunLog
 from reliability_wrapper.metrics import auroc
 from reliability_wrapper.pointmass import inside_arena, on_ring, outside_arena
 
-from common import AgentConfig, cli, run_jobs, train_sb3
+from common import AgentConfig, cli, run_jobs, set_tail_quantile, train_sb3
+from quality_tables import FACTOR_LEVELS, KINDS, PAIRS, TAPS, report
 
-TAPS = ("input", "features", "both")
-KINDS = ("reliability", "rnd")
-PAIRS = ("seed", "quadrant")
 POLICY_MACS = 20 * 64 + 64 * 64 + 64 * 9
 """multiply-adds of the policy's 20-64-64-9 Q-network per state"""
 
@@ -70,6 +69,8 @@ class Setting:
     """weight of the forget loss (Eq. 16)"""
     estimator: str = "default"
     """far-state design (docs/far_states.md): a key of ESTIMATORS (default: the library's)"""
+    tail_quantile: float | None = None
+    """the running quantile of ``m`` that the far-state factor's ``tail`` tracks (None: the library's 0.99)"""
 
 
 BASE = Setting()
@@ -97,12 +98,15 @@ STUDY: dict[str, Setting] = {
     "base+paper_estimator": dataclasses.replace(BASE, estimator="paper"),
     "size=8-8x4+paper_estimator": dataclasses.replace(BASE, hidden=(8, 8), out=4, estimator="paper"),
     "size=8-8x4+z_estimator": dataclasses.replace(BASE, hidden=(8, 8), out=4, estimator="z"),
+    "size=8-8x4+tail_q0.999": dataclasses.replace(BASE, hidden=(8, 8), out=4, tail_quantile=0.999),
+    "size=8-8x4+tail_max": dataclasses.replace(BASE, hidden=(8, 8), out=4, tail_quantile=1.0),
 }
 ESTIMATORS = {"default": {}, "paper": {"far_decay": None}, "z": {"standardize": True, "far_decay": None},
               "z_factor_in_loss": {"standardize": True, "far_in_loss": True}}
 """keyword arguments of ReliabilityEstimator per ``Setting.estimator``"""
 """The study: one choice changed from ``base`` at a time (plus a few extras)."""
-EXTRAS = ("sampler=consistent_wide", "size=16-16x4", "size=8-8x4+updates=1800", "size=32x8+updates=1800")
+EXTRAS = ("sampler=consistent_wide", "size=16-16x4", "size=8-8x4+updates=1800", "size=32x8+updates=1800",
+          "size=8-8x4+tail_q0.999", "size=8-8x4+tail_max")
 """Settings measured once but left out of the default run, to keep it near 10 minutes on 2 busy cores."""
 DEFAULT_SETTINGS = tuple(name for name in STUDY if name not in EXTRAS)
 
@@ -276,7 +280,22 @@ def build_monitor(agent: Agent, setting: Setting, seed: int) -> ReliabilityMonit
 
     sizes = {"hidden": setting.hidden, "out_features": setting.out}
     est = {**sizes, "lam": setting.lam, "p": setting.p, "forget_weight": setting.forget_weight, **ESTIMATORS[setting.estimator]}
-    return make_monitor(agent.model, make_sampler(setting.sampler, agent.obs), estimator_kwargs=est, rnd_kwargs=sizes, seed=seed)
+    mon = make_monitor(agent.model, make_sampler(setting.sampler, agent.obs), estimator_kwargs=est, rnd_kwargs=sizes, seed=seed)
+    if setting.tail_quantile is not None:
+        set_tail_quantile(mon, setting.tail_quantile)
+    return mon
+
+
+def id_factors(mon: ReliabilityMonitor, obs: np.ndarray) -> dict[str, np.ndarray]:
+    """The far-state factor that multiplies each tap's reliability on ``obs``: its own, times the input gate's.
+
+    Empty for an estimator without the factor (``far_decay=None``).
+    """
+    feats = mon.features(torch.as_tensor(obs))
+    with torch.no_grad():
+        own = {t: est.far_factor(feats[t]) for t, est in mon.reliability.items() if est.far_decay is not None}
+    gate = own.get("input") if mon.input_factor else None
+    return {t: (f if gate is None or t == "input" else f * gate).numpy().astype(np.float64) for t, f in own.items()}
 
 
 def scores(mon: ReliabilityMonitor, obs: np.ndarray) -> dict[str, np.ndarray]:
@@ -302,7 +321,8 @@ def train_and_score(cfg: Config, agent: Agent, setting: Setting, seed: int) -> d
     for _ in range(max(1, round(setting.updates * cfg.updates_scale))):
         mon.update(torch.as_tensor(agent.obs[rng.integers(0, len(agent.obs), cfg.batch)]))
     seconds = time.perf_counter() - t0
-    out = {"grid": scores(mon, grid), "id": scores(mon, id_obs), "untrained": untrained, "seconds": seconds}
+    out = {"grid": scores(mon, grid), "id": scores(mon, id_obs), "untrained": untrained, "seconds": seconds,
+           "id_factor": id_factors(mon, id_obs)}
     mon.detach()
     return out
 
@@ -324,6 +344,9 @@ def ranking_metrics(res: dict[str, Any]) -> dict[str, float]:
         both = np.concatenate([res["grid"][key], res["id"][key]])
         m[f"{key}/trained_min"], m[f"{key}/trained_max"] = float(both.min()), float(both.max())
         m[f"{key}/untrained_min"], m[f"{key}/untrained_max"] = float(res["untrained"][key].min()), float(res["untrained"][key].max())
+    for tap, f in res.get("id_factor", {}).items():
+        for level in FACTOR_LEVELS:
+            m[f"reliability/{tap}/id_factor_below_{level:g}"] = float(np.mean(f < level))
     m["train/seconds"] = res["seconds"]
     return m
 
@@ -361,7 +384,7 @@ def run_setting(cfg: Config, setting: Setting, full: dict[int, dict[str, Any]], 
     per_seed: dict[int, dict[str, float]] = {}
     for s in range(cfg.seeds):
         m = ranking_metrics(full[s])
-        m.update({f"quadrant/{k}": v for k, v in ranking_metrics(quad[s]).items() if "auroc" in k})
+        m.update({f"quadrant/{k}": v for k, v in ranking_metrics(quad[s]).items() if "auroc" in k or "id_factor" in k})
         m.update(transfer_metrics(full[s], full[(s + 1) % cfg.seeds], cfg.accept, "seed"))
         m.update(transfer_metrics(full[s], quad[s], cfg.accept, "quadrant"))
         for kind in KINDS:
@@ -381,59 +404,6 @@ def aggregate(per_seed: dict[int, dict[str, float]]) -> dict[str, dict[str, floa
         out[key] = {"mean": float(v.mean()), "std": float(v.std()), "min": float(v.min()), "max": float(v.max()),
                     "values": [float(x) for x in v]}
     return out
-
-
-# -- tables -----------------------------------------------------------------------------
-def _cell(agg: dict[str, dict[str, float]], key: str, pct: bool = False) -> str:
-    v = agg[key]
-    return f"{100 * v['mean']:.1f} ± {100 * v['std']:.1f}" if pct else f"{v['mean']:.3f} ± {v['std']:.3f}"
-
-
-def auroc_table(agg: dict[str, dict[str, float]], n_seeds: int) -> str:
-    """AUROC per tap, reliability vs RND, with per-seed values."""
-    lines = [f"| tap | AUROC | reliability (mean ± std, {n_seeds} seeds) | RND | reliability per seed | RND per seed |",
-             "|---|---|---|---|---|---|"]
-    for tap in TAPS:
-        for what in ("inside_vs_outside", "ring_vs_outside"):
-            keys = [f"{k}/{tap}/auroc_{what}" for k in KINDS]
-            per = ["[" + ", ".join(f"{x:.3f}" for x in agg[k]["values"]) + "]" for k in keys]
-            lines.append(f"| {tap} | {what} | {_cell(agg, keys[0])} | {_cell(agg, keys[1])} | {per[0]} | {per[1]} |")
-    return "\n".join(lines)
-
-
-def transfer_table(agg: dict[str, dict[str, float]]) -> str:
-    """False-accept / false-reject (%) of a threshold taken on model A and applied to model B."""
-    lines = ["| tap | B | reliability false-accept % | reliability false-reject % | RND false-accept % | RND false-reject % "
-             "| reliability threshold per seed | RND threshold per seed |", "|---|---|---|---|---|---|---|---|"]
-    for tap in TAPS:
-        for pair in PAIRS:
-            cells = [_cell(agg, f"{k}/{tap}/transfer_{pair}/{e}", pct=True) for k in KINDS for e in ("false_accept", "false_reject")]
-            cells += ["[" + ", ".join(f"{x:.3g}" for x in agg[f"{k}/{tap}/transfer_{pair}/threshold"]["values"]) + "]" for k in KINDS]
-            lines.append(f"| {tap} | {pair} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
-
-
-def study_table(study: dict[str, dict[str, dict[str, float]]]) -> str:
-    """One row per setting: AUROC inside-vs-outside per tap, transfer error (both tap, mean of both pairs), cost."""
-    head = ["setting", "rel in", "rel feat", "rel both", "RND in", "RND feat", "RND both",
-            "rel FA %", "rel FR %", "RND FA %", "RND FR %", "rel untrained max", "MACs/policy", "s/seed"]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for name, agg in study.items():
-        auc = [f"{agg[f'{k}/{t}/auroc_inside_vs_outside']['mean']:.3f}" for k in KINDS for t in TAPS]
-        tr = [f"{100 * agg[f'{k}/both/transfer/{e}']['mean']:.1f}" for k in KINDS for e in ("false_accept", "false_reject")]
-        unt = max(agg[f"reliability/{t}/untrained_max"]["max"] for t in TAPS)
-        lines.append(f"| {name} | " + " | ".join([*auc, *tr, f"{unt:g}", f"{agg['macs_vs_policy']['mean']:.2f}",
-                                                   f"{agg['train/seconds']['mean']:.0f}"]) + " |")
-    return "\n".join(lines)
-
-
-def report(study: dict[str, dict[str, dict[str, float]]], n_seeds: int) -> str:
-    """The three tables as markdown: AUROC and transfer for the reference setting, then the study."""
-    ref = next(iter(study))
-    return (f"## AUROC per tap, setting `{ref}`\n\n{auroc_table(study[ref], n_seeds)}\n\n"
-            f"## Threshold transfer, setting `{ref}` (threshold accepts the share `accept` of A's in-distribution states)\n\n"
-            f"{transfer_table(study[ref])}\n\n## Study (mean over {n_seeds} seeds; FA/FR: `both` tap, mean of seed and quadrant transfer)\n\n"
-            f"{study_table(study)}\n")
 
 
 # -- entry point --------------------------------------------------------------------------

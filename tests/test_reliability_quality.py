@@ -42,6 +42,10 @@ def test_summary_has_every_metric_per_tap_kind_and_seed(quick_run):
             assert agg[f"reliability/{tap}/untrained_max"]["max"] == 0.0
             assert agg[f"rnd/{tap}/untrained_min"]["min"] > 0.0
             assert 0.0 <= agg[f"reliability/{tap}/trained_min"]["min"] and agg[f"reliability/{tap}/trained_max"]["max"] <= 1.0
+        for tap in ("input", "features"):  # the far-state factor on in-distribution states: shares, nested by level
+            for pre in ("", "quadrant/"):
+                below = [agg[f"{pre}reliability/{tap}/id_factor_below_{lv:g}"]["mean"] for lv in rq.FACTOR_LEVELS]
+                assert 0.0 <= below[2] <= below[1] <= below[0] <= 1.0
     on_disk = json.loads((tmp / "out" / "summary.json").read_text())
     assert on_disk["aggregate"]["base"]["reliability/both/auroc_inside_vs_outside"] == summary["aggregate"]["base"]["reliability/both/auroc_inside_vs_outside"]
 
@@ -50,9 +54,11 @@ def test_tables_are_printed_and_written(quick_run, capsys):
     tmp, uri, argv, summary = quick_run
     text = (tmp / "out" / "tables.md").read_text()
     assert text == rq.report(summary["aggregate"], 2)
-    for head in ("## AUROC per tap", "## Threshold transfer", "## Study"):
+    for head in ("## AUROC per tap", "## Threshold transfer", "## Study", "## Transfer detail"):
         assert head in text
-    study_rows = [line for line in text.split("## Study")[1].splitlines() if line.startswith("| ") and "setting" not in line]
+    detail_rows = [line for line in text.split("## Transfer detail")[1].splitlines() if line.startswith("| ") and "setting" not in line]
+    assert [row.split("|")[1].strip() for row in detail_rows] == list(SETTINGS)
+    study_rows = [line for line in text.split("## Study")[1].split("## Transfer detail")[0].splitlines() if line.startswith("| ") and "setting" not in line]
     assert [row.split("|")[1].strip() for row in study_rows] == list(SETTINGS)
     transfer_rows = [line for line in text.split("## Threshold transfer")[1].split("## Study")[0].splitlines()
                      if line.startswith("| ") and "false-accept" not in line]
