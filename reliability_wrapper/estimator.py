@@ -265,6 +265,7 @@ class ReliabilityEstimator(PairEstimator):
             "regularizer": reg,
         }
 
+    @torch.enable_grad()  # an update trains, also when called under torch.no_grad()
     def update(self, trained: Any, irrelevant: Any) -> dict[str, float]:
         """Fold ``trained`` into the running statistics, then take one Adam step on :meth:`loss`.
 

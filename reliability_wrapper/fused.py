@@ -261,6 +261,7 @@ def _check_finite(x: torch.Tensor, parts: Mapping[str, torch.Tensor]) -> None:
             as_batch(part, features=part.shape[1], dtype=part.dtype, device=part.device, name=name)
 
 
+@torch.enable_grad()  # an update trains, also when called under torch.no_grad()
 def fused_update(est: ReliabilityEstimator, trained: Any, irrelevant: Any) -> dict[str, float]:
     """:meth:`ReliabilityEstimator.update` through the packed trainer (one estimator).
 

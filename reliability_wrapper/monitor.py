@@ -327,6 +327,7 @@ class ReliabilityMonitor(nn.Module):
             feats, n = self._training_features(obs, irrelevant)
             return {(term, kind, tap): v for _, kind, tap, terms in self._terms(feats, n) for term, v in terms.items()}
 
+    @torch.enable_grad()  # an update trains, also when called under torch.no_grad()
     def update(self, obs: torch.Tensor, irrelevant: torch.Tensor | None = None) -> dict[str, float]:
         """One update of every estimator from a batch of trained observations.
 

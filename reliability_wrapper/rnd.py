@@ -106,6 +106,7 @@ class RNDEstimator(PairEstimator):
         """The predictor's distillation loss on trained states: ``{"loss"}``."""
         return {"loss": self(self._check_train(trained, "trained")).mean()}
 
+    @torch.enable_grad()  # an update trains, also when called under torch.no_grad()
     def update(self, trained: Any) -> dict[str, float]:
         """Take one Adam step on the predictor; the target never changes.
 

@@ -59,3 +59,19 @@ def test_monitor_reset_estimators_scores_zero_on_the_packed_path_then_learns_aga
     for _ in range(40):
         mon.update(data[torch.randint(512, (128,), generator=g)])
     assert mon.score(data[:64]).reliability["both"].mean() > 0.05
+
+
+def test_updates_train_under_no_grad_too():
+    """An update called inside ``torch.no_grad()`` (as in a user's evaluation loop) still trains."""
+    policy = nn.Sequential(nn.Linear(6, 8), nn.ReLU(), nn.Linear(8, 3))
+    mon = ReliabilityMonitor(policy, lambda n, g: 3 * torch.rand(n, 6, generator=g) - 1.5, seed=0)
+    est, rnd = ReliabilityEstimator(6, seed=1), RNDEstimator(6, seed=2)
+    x = 0.5 + 0.1 * torch.randn(32, 6, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        mon.update(x)
+        est.update(x, torch.rand(32, 6))
+        rnd.update(x)
+        assert not torch.is_grad_enabled()  # the caller's mode is left as it was
+    assert int(est.updates_) == int(rnd.updates_) == 1
+    assert all(int(e.updates_) == 1 for e in (*mon.reliability.values(), *mon.rnd.values()))
+    assert est.reliability(x).max() > 0
