@@ -271,19 +271,15 @@ def train_sb3(
     t0 = time.perf_counter()
     if steps > 0:  # estimators refitted after training do not train beside it
         model.learn(steps, callback=CallbackList([*([] if cfg.refit_estimators else callbacks), ProgressAndStop()]))
-        for cb in callbacks:
-            cb.init_callback(model)  # what refit() samples from
+        if cfg.refit_estimators:
+            for cb in callbacks:
+                cb.init_callback(model)  # what refit() samples from
     t_dqn = time.perf_counter() - t0
     keep.restore()
     updates = 0
     for cb in callbacks:  # align the estimators with the kept features: the DQN no longer moves
         if steps > 0 and cfg.final_estimator_updates > 0:
-            if cfg.refit_estimators:
-                cb.refit(cfg.final_estimator_updates)
-            else:
-                for _ in range(cfg.final_estimator_updates):
-                    cb.monitor.update(cb.sample())
-                    cb.updates += 1
+            (cb.refit if cfg.refit_estimators else cb.train)(cfg.final_estimator_updates)
         updates = cb.updates
     stats = _stats(t0, t_dqn, model.num_timesteps, model._n_updates, updates, keep)
     return TrainedAgent(monitors, untrained, stats, model, lambda s, sd: make_monitor(model, s, rnd=False, seed=sd))

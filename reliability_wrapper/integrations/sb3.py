@@ -293,23 +293,35 @@ class ReliabilityCallback(BaseCallback):
             self.last_logs = self.monitor.update(batch)
         except ReliabilityUpdateError as exc:  # refused: the estimators are exactly as before
             self.skipped += 1
-            if self.logger is not None:
-                self.logger.record("skipped_updates", self.skipped)
+            self.logger.record("skipped_updates", self.skipped)
             if self.skipped == 1:
                 warnings.warn(f"ReliabilityCallback skipped an update (counted in .skipped): {exc}", RuntimeWarning, stacklevel=3)
             return True
         self.updates += 1
-        if self.logger is not None:
-            for key, value in self.last_logs.items():
-                self.logger.record_mean(key, value)
+        for key, value in self.last_logs.items():
+            self.logger.record_mean(key, value)
         return True
+
+    def train(self, updates: int) -> int:
+        """Take ``updates`` updates now on batches from the agent's current buffer, as during training.
+
+        :param updates: updates to take, > 0.
+        :return: the updates taken (fewer if the buffer is empty or some were refused).
+        """
+        if not (isinstance(updates, int) and updates > 0):
+            raise ValueError(f"updates must be a positive int, got {updates!r}")
+        before = self.updates
+        for _ in range(updates):
+            if not self._train_once():
+                break
+        return self.updates - before
 
     def refit(self, updates: int) -> int:
         """Fit the estimators afresh to the policy as it is now, from the agent's current buffer.
 
         Every estimator is reset to untrained
         (:meth:`~reliability_wrapper.ReliabilityMonitor.reset_estimators`), then takes
-        ``updates`` updates on batches drawn as during training. Use it after ``learn()`` (or
+        ``updates`` updates on batches drawn as during training (:meth:`train`). Use it after ``learn()`` (or
         after restoring a best checkpoint): estimators trained beside a learning agent followed
         features that kept moving, and more updates on the final buffer do not always undo that
         (``docs/switching.md``).
@@ -320,11 +332,7 @@ class ReliabilityCallback(BaseCallback):
         if not (isinstance(updates, int) and updates > 0):
             raise ValueError(f"updates must be a positive int, got {updates!r}")
         self.monitor.reset_estimators()
-        before = self.updates
-        for _ in range(updates):
-            if not self._train_once():
-                break
-        return self.updates - before
+        return self.train(updates)
 
 
 class ReliableModel:
