@@ -26,13 +26,12 @@ from typing import Any
 import torch
 from torch import nn
 
-from ._packing import Pair, Stats, groups_of, pack, softsign_
+from ._packing import LOG_ZERO, Pair, Stats, groups_of, pack, softsign_
+from ._small_batch import SmallBatch
 from ._validation import as_batch
 from .keys import BOTH, RELIABILITY
 from .standardizer import RunningStandardizer
 
-#: a log-factor at or below this is a factor of exactly 0 in float32 and float64 (exp(-1e4) == 0)
-_LOG_ZERO = -1e4
 _INPLACE = {nn.Softsign: softsign_, nn.ReLU: torch.relu_, nn.Tanh: torch.tanh_}
 
 
@@ -142,6 +141,7 @@ class Layout:
                 st[j, lo:hi] = std.decay / (stats[t][1].square() * ((hi - lo) * float(std.tail)))
             self.factors.append((gi, st, g.w1.new_tensor([rel[t].standardizer.decay for t in mine]).unsqueeze(1)))
             columns += mine
+        self.small: SmallBatch | None | bool = False  # built on first use
         self.mix = None
         if self.planned and columns:
             self.mix = self.groups[0].w1.new_zeros(len(self.rel_taps), len(columns))  # (R, F): 1 where row i uses column c
@@ -162,9 +162,18 @@ class Layout:
             out[t] = x
         return out
 
-    def __call__(self, features: Mapping[str, torch.Tensor], check: Any) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
-        """Reliability and uncertainty per tap (and ``"both"``); ``check(x, parts)`` raises on non-finite rows."""
+    def __call__(self, features: Mapping[str, torch.Tensor], check: Any, numpy_rows: int = 0) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+        """Reliability and uncertainty per tap (and ``"both"``); ``check(x, parts)`` raises on non-finite rows.
+
+        Batches of at most ``numpy_rows`` rows run through :class:`~reliability_wrapper._small_batch.SmallBatch`
+        where it applies.
+        """
         xs = self.inputs(features)
+        if numpy_rows and xs[self.taps[0]].shape[0] <= numpy_rows:
+            if self.small is False:
+                self.small = SmallBatch.of(self)
+            if self.small is not None and xs[self.taps[0]].shape[0] <= self.small.max_rows:
+                return self.small(xs, features, check)
         rs, us, xts = [], [], []
         for g in self.groups:
             x = xs[g.taps[0]] if len(g.taps) == 1 else torch.cat([xs[t] for t in g.taps], 1)
@@ -203,7 +212,7 @@ class Layout:
             for gi, st, decay in self.factors:  # log factor = min(0, decay - (x - mean)^2 @ S), per tap
                 logs.append(torch.addmm(decay, st, xts[gi].square(), alpha=-1.0))
             log = logs[0] if len(logs) == 1 else torch.cat(logs)
-            log.nan_to_num_(nan=_LOG_ZERO, neginf=_LOG_ZERO).clamp_(_LOG_ZERO, 0.0)  # an overflowing row is far: 0
+            log.nan_to_num_(nan=LOG_ZERO, neginf=LOG_ZERO).clamp_(LOG_ZERO, 0.0)  # an overflowing row is far: 0
             r.mul_(torch.mm(self.mix, log).exp_())
             return
         if not self.fallback:

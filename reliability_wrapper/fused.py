@@ -112,6 +112,8 @@ class PackedEstimators:
     :param reliability: tap name -> :class:`ReliabilityEstimator` (the monitor's ``.reliability``).
     :param rnd: tap name -> :class:`RNDEstimator` (the monitor's ``.rnd``); either may be empty, not both.
     :param stack_rows: batches of at most this many rows use one group for all taps.
+    :param numpy_rows: CPU batches of at most this many rows are scored in numpy
+        (:mod:`~reliability_wrapper._small_batch`: less dispatch per operation); 0: never.
     """
 
     def __init__(
@@ -119,11 +121,15 @@ class PackedEstimators:
         reliability: Mapping[str, ReliabilityEstimator],
         rnd: Mapping[str, RNDEstimator],
         stack_rows: int = 512,
+        numpy_rows: int = 64,
     ) -> None:
         if not (reliability or rnd):
             raise ValueError("PackedEstimators needs at least one estimator")
         self.reliability, self.rnd = reliability, rnd
         self.stack_rows = int(stack_rows)
+        if isinstance(numpy_rows, bool) or not isinstance(numpy_rows, int) or numpy_rows < 0:
+            raise ValueError(f"numpy_rows must be an int >= 0, got {numpy_rows!r}")
+        self.numpy_rows = numpy_rows
         self._generation = -1  # structure: rebuilt when a module, parameter or buffer is assigned
         self._watch: TensorKey | None = None  # values: rebuilt when one changes in place or is replaced
         self._signature: list[int] = []
@@ -210,7 +216,7 @@ class PackedEstimators:
         layout = self._layouts.get((stacked, gate))
         if layout is None:
             layout = self._layouts[(stacked, gate)] = Layout(self._pairs, self.taps, self._sizes, self._stats, stacked, gate, self._dtype, self._device)
-        return layout(features, _check_finite)
+        return layout(features, _check_finite, self.numpy_rows)
 
     def loss(self, features: Mapping[str, torch.Tensor], n: int) -> Terms | None:
         """Every estimator's differentiable loss terms, from one frozen and one trained pass per group.

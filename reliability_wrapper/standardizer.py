@@ -19,6 +19,15 @@ import torch
 from torch import nn
 
 
+def _quantile(m: torch.Tensor, q: float) -> torch.Tensor:
+    """``torch.quantile(m, q)`` (linear interpolation; NaN if any value is NaN) from one sort, in few operations."""
+    srt = m.sort().values  # NaN sorts last
+    pos = q * (srt.numel() - 1)
+    lo = int(pos)
+    v = srt[lo] if lo == pos else torch.lerp(srt[lo], srt[lo + 1], pos - lo)
+    return torch.where(srt[-1].isnan(), srt[-1], v)
+
+
 class RunningStandardizer(nn.Module):
     """Per-feature running mean and variance of trained states, plus the tail of ``m``.
 
@@ -73,9 +82,9 @@ class RunningStandardizer(nn.Module):
         float's smallest number: z-scores of other rows would otherwise overflow the networks.
         """
         var = self.var.clamp_min(0.0)
-        rms = var.mean().sqrt()
-        floor = torch.where(rms > 0, self.min_std * rms + torch.finfo(var.dtype).tiny, torch.ones_like(rms))
-        return var.sqrt().clamp_min(floor)
+        rms = var.mean().sqrt_()
+        floor = torch.where(rms > 0, rms.mul_(self.min_std).add_(torch.finfo(var.dtype).tiny), 1.0)
+        return var.sqrt_().clamp_min_(floor)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """``(x - mean) / std`` per feature."""
@@ -97,12 +106,12 @@ class RunningStandardizer(nn.Module):
         x = x.to(self.mean.dtype)
         rate = max(1.0 / (int(self.count) + 1), self.momentum)
         bmean = x.mean(0)
-        bvar = x.var(0, unbiased=False)
+        bvar = (x - bmean).square_().mean(0)  # two passes, as exact as x.var(0) and far cheaper along columns
         delta = bmean - self.mean
-        self.mean.add_(rate * delta)
-        self.var.mul_(1.0 - rate).add_(rate * bvar + rate * (1.0 - rate) * delta.square())
+        self.mean.add_(delta, alpha=rate)
+        self.var.mul_(1.0 - rate).add_(bvar, alpha=rate).add_(delta.square_(), alpha=rate * (1.0 - rate))
         m = self(x).square().mean(1)
-        q = torch.quantile(m.to(torch.float64), self.quantile).to(self.tail.dtype)
+        q = _quantile(m.to(self.tail.dtype), self.quantile)
         q = torch.nan_to_num(q, nan=1.0, posinf=torch.finfo(self.tail.dtype).max).clamp_min(1e-6)
         self.tail.mul_(1.0 - rate).add_(rate * q)
         self.count += 1
