@@ -23,7 +23,7 @@ one ``addmm`` over every tap, later layers one ``baddbmm`` each), in batch-last 
   sub-gradient then starts the training), and one backward pass trains every estimator
   (:func:`~reliability_wrapper._pair.train_step`).
 
-Small batches are bound by dispatch, so up to ``stack_rows`` (512) rows all taps go
+Small batches are bound by dispatch, so up to ``stack_rows`` (2048) rows all taps go
 through one group (layer 0 block-diagonal over the concatenated taps: wasted
 multiply-adds, fewer operations); larger batches use one group per tap.
 
@@ -120,7 +120,7 @@ class PackedEstimators:
         self,
         reliability: Mapping[str, ReliabilityEstimator],
         rnd: Mapping[str, RNDEstimator],
-        stack_rows: int = 512,
+        stack_rows: int = 2048,
         numpy_rows: int = 64,
     ) -> None:
         if not (reliability or rnd):

@@ -55,7 +55,7 @@ SIZES = [
 
 
 @pytest.mark.parametrize("sizes", SIZES, ids=lambda s: str(s))
-@pytest.mark.parametrize("batch", [1, 7, 300, 600])  # 600 > stack_rows: one group per tap
+@pytest.mark.parametrize("batch", [1, 7, 300, 2100])  # 2100 > stack_rows: one group per tap
 def test_fused_agrees_with_unfused(sizes: dict, batch: int) -> None:
     m = monitor(**copy.deepcopy(sizes))
     g = torch.Generator().manual_seed(1)

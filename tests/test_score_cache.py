@@ -100,7 +100,7 @@ CHANGES = [_replaced_activation, _inplace_weight, _inplace_bias, _inplace_stats,
 
 
 @pytest.mark.parametrize("change", CHANGES, ids=lambda f: f.__name__.strip("_"))
-@pytest.mark.parametrize("batch", [3, 700])  # one stacked group, and one group per tap (past stack_rows)
+@pytest.mark.parametrize("batch", [3, 2100])  # one stacked group, and one group per tap (past stack_rows)
 def test_a_change_after_a_score_changes_the_next_score(change, batch: int) -> None:
     m = trained_monitor()
     obs = torch.randn(batch, 6, generator=torch.Generator().manual_seed(2)) * 0.5
