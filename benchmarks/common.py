@@ -76,6 +76,15 @@ class AgentConfig:
     refit_estimators: bool = False
     """fit the estimators to the final (kept) DQN only, from a fresh start
     (``ReliabilityCallback.refit``), instead of training them beside the DQN and continuing"""
+    refit_source: str = "buffer"
+    """what a refit learns from: ``buffer`` (the final replay buffer: every state the DQN
+    experienced, early exploration included) or ``rollouts`` (the kept policy's own states:
+    ``collect_policy_states`` in its training env, ``refit_rollout_steps`` observations with
+    ``refit_rollout_eps`` random actions; sb3 only)"""
+    refit_rollout_steps: int = 16_384
+    """observations collected from the kept policy's roll-outs when ``refit_source`` is ``rollouts``"""
+    refit_rollout_eps: float = 0.1
+    """random-action probability in those roll-outs (a wider cover of the policy's paths)"""
 
 
 @dataclass
@@ -118,6 +127,20 @@ def set_tail_quantile(mon: ReliabilityMonitor, quantile: float) -> None:
     for est in mon.reliability.values():
         if getattr(est, "standardizer", None) is not None:
             est.standardizer.quantile = float(quantile)
+
+
+REFIT_SOURCES = ("buffer", "rollouts")
+
+
+def check_refit(cfg: AgentConfig) -> None:
+    """Refuse a refit source the config's trainer cannot give (one message for every benchmark)."""
+    if cfg.refit_source not in REFIT_SOURCES:
+        raise ValueError(f"refit_source must be one of {REFIT_SOURCES}, got {cfg.refit_source!r}")
+    if cfg.refit_estimators and cfg.refit_source == "rollouts" and cfg.framework != "sb3":
+        raise ValueError(f"refit_source='rollouts' needs framework='sb3' (got {cfg.framework!r}); use refit_source='buffer'")
+    if cfg.refit_source == "rollouts" and (cfg.refit_rollout_steps <= 0 or not 0.0 <= cfg.refit_rollout_eps <= 1.0):
+        raise ValueError(f"refit_rollout_steps must be > 0 and refit_rollout_eps in [0, 1], got "
+                         f"{cfg.refit_rollout_steps} and {cfg.refit_rollout_eps}")
 
 
 def q_values(output: Any) -> torch.Tensor:
@@ -226,8 +249,9 @@ def train_sb3(
     from stable_baselines3.common.vec_env import VecEnvWrapper
 
     from reliability_wrapper.pointmass import make_sb3_vec_env
-    from reliability_wrapper.integrations.sb3 import ReliabilityCallback, make_monitor
+    from reliability_wrapper.integrations.sb3 import ReliabilityCallback, collect_policy_states, make_monitor
 
+    check_refit(cfg)
     steps = _steps(cfg, quadrant, steps)
     env = make_sb3_vec_env(cfg.n_envs, seed=1000 * seed + 100 * (quadrant or 0), quadrant=quadrant)
     if reward_sign != 1.0:
@@ -276,12 +300,20 @@ def train_sb3(
                 cb.init_callback(model)  # what refit() samples from
     t_dqn = time.perf_counter() - t0
     keep.restore()
-    updates = 0
+    states, updates = None, 0
+    refit = steps > 0 and cfg.final_estimator_updates > 0 and cfg.refit_estimators
+    if refit and cfg.refit_source == "rollouts":  # the kept policy's own states, from its training starts
+        states = collect_policy_states(model, make_sb3_vec_env(cfg.n_envs, quadrant=quadrant), cfg.refit_rollout_steps,
+                                       epsilon=cfg.refit_rollout_eps, seed=20_000 + 1000 * seed + 100 * (quadrant or 0))
     for cb in callbacks:  # align the estimators with the kept features: the DQN no longer moves
-        if steps > 0 and cfg.final_estimator_updates > 0:
-            (cb.refit if cfg.refit_estimators else cb.train)(cfg.final_estimator_updates)
+        if refit:
+            cb.refit(cfg.final_estimator_updates, states=states)
+        elif steps > 0 and cfg.final_estimator_updates > 0:
+            cb.train(cfg.final_estimator_updates)
         updates = cb.updates
     stats = _stats(t0, t_dqn, model.num_timesteps, model._n_updates, updates, keep)
+    if states is not None:
+        stats["train/refit_states"] = float(len(states))
     return TrainedAgent(monitors, untrained, stats, model, lambda s, sd: make_monitor(model, s, rnd=False, seed=sd))
 
 
@@ -323,6 +355,7 @@ def train_torchrl(
     from reliability_wrapper.pointmass import PointMassVecEnv
     from reliability_wrapper.integrations.torchrl import ReliabilityLoss, ReliabilityModule, make_monitor
 
+    check_refit(cfg)
     steps = _steps(cfg, quadrant, steps)
     torch.manual_seed(seed)
     env = GymWrapper(PointMassVecEnv(cfg.n_envs, quadrant=quadrant), device="cpu")

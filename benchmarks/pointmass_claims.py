@@ -1,9 +1,9 @@
 """The claims of the main benchmark, each decided in code from the runs, and the summary tables.
 
 (a)-(c) are the paper's claims on the full-ring model, (d) the goal ratio per bin of start
-reliability on the quadrant models, (e) the paper's switching result; (f)-(i) go beyond the
+reliability on the quadrant models, (e) the paper's switching result; (f)-(j) go beyond the
 paper: competent members, pools with an untrained or an experienced-but-incompetent member,
-and the competence-aware rule (docs/switching.md).
+the competence-aware rule, and the paper's rule with a random tie-break (docs/switching.md).
 """
 
 from __future__ import annotations
@@ -38,8 +38,8 @@ def _claim_d(starts: dict[int, dict[str, tuple[np.ndarray, np.ndarray]]]) -> dic
     }
 
 
-def _switching(runs: Runs) -> dict[str, Any]:
-    """(e): per seed, the paper's rule on the quadrant pool vs the best single quadrant model."""
+def _switching(runs: Runs, rule_checked: str = "reliability") -> dict[str, Any]:
+    """(e): per seed, the paper's rule (or ``rule_checked``) on the quadrant pool vs the best single quadrant model."""
     ev: dict[str, Any] = {}
     ok = []
     for where in WHERE:
@@ -47,8 +47,9 @@ def _switching(runs: Runs) -> dict[str, Any]:
         for rule in RULES:
             ev[f"{where}_{rule}_per_seed"] = [r[f"quadrants/{rule}"][f"{where}/success_rate"] for r in runs.values()]
         ev[f"{where}_best_single_per_seed"] = best
-        ok += [s >= b for s, b in zip(ev[f"{where}_reliability_per_seed"], best)]
-        ev[f"{where}_reliability_at_least_best_single_every_seed"] = all(s >= b for s, b in zip(ev[f"{where}_reliability_per_seed"], best))
+        mine = ev[f"{where}_{rule_checked}_per_seed"]
+        ok += [s >= b for s, b in zip(mine, best)]
+        ev[f"{where}_{rule_checked}_at_least_best_single_every_seed"] = all(s >= b for s, b in zip(mine, best))
     return {"holds": all(ok), **ev}
 
 
@@ -102,6 +103,8 @@ def check_claims(agg: dict[str, Any], runs: Runs, starts: dict[int, dict[str, tu
         },
         "d_goal_ratio_rises": _claim_d(starts),
         "e_switching": _switching(runs),
+        "j_tie_break_switching": {k: v for k, v in _switching(runs, "reliability_ties").items()
+                                  if k == "holds" or "ties" in k or "best_single_per_seed" in k},
         "f_competent_quadrant_models": {
             "holds": all(solved.values()), "solved": f"{sum(solved.values())} of {len(solved)}",
             "own_quadrant_success": {k: runs[int(k[4:k.index('/')])][k.split('/')[1]]["own_quadrant/success_rate"] for k in solved},

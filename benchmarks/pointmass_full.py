@@ -43,7 +43,7 @@ from reliability_wrapper.metrics import auroc, goal_ratio_by_bin, spearman
 from reliability_wrapper.pointmass import inside_arena, on_ring, outside_arena
 
 import pools
-from common import TRAINERS, AgentConfig, cli, run_jobs, scored_policy
+from common import TRAINERS, AgentConfig, check_refit, cli, run_jobs, scored_policy
 from pointmass_claims import check_claims, markdown
 
 TAPS = ("input", "features", "both")
@@ -85,6 +85,9 @@ class Config(AgentConfig):
     """trainings (fresh seeds) of a quadrant model until it solves its quadrant; the last is kept"""
     anti_goal_steps: int = 30_000
     """environment steps of the anti-goal model (negated reward, no early stop)"""
+    tie_margin: float = pools.TIE_MARGIN
+    """the ``reliability_ties`` rule: members within this of the highest reliability are tied and
+    one of them is drawn at random (docs/switching.md: it leaves the stalls next to the goal)"""
     competence_starts: int = 256
     """training starts rolled out to collect the successful episodes' states (competence monitors)"""
     competence_eps: float = 0.1
@@ -109,6 +112,7 @@ class Config(AgentConfig):
             self, seeds=1, full_steps=6_000, quadrant_steps=3_000, learning_starts=1_000, ring_starts=32, own_starts=32,
             estimator_every=2, estimator_batch=256, check_every=2_000, final_estimator_updates=50, attempts=1,
             anti_goal_steps=2_000, competence_starts=32, competence_updates=30, n_envs=8,
+            refit_rollout_steps=1_024,
         )
 
 
@@ -256,7 +260,7 @@ def run_pools(cfg: Config, seed: int, out: Path, states: list[pools.MemberState]
     for pool in pools.POOLS:
         for rule in pools.RULES:
             record = figs and rule in ("reliability", "competence")
-            res.runs[f"{pool}/{rule}"], g = pools.evaluate_pool(members, pool, rule, seed, ring, grid, record)
+            res.runs[f"{pool}/{rule}"], g = pools.evaluate_pool(members, pool, rule, seed, ring, grid, record, cfg.tie_margin)
             res.comparison[f"{pool}/{rule}"] = _point(g)
             if record:
                 switched[f"{pool}/{rule}"] = g
@@ -349,6 +353,12 @@ def parse_args(argv: list[str] | None = None) -> Config:
         raise SystemExit(f"--framework must be one of {sorted(TRAINERS)}, got {cfg.framework!r}")
     for name in cfg.samplers:
         make_sampler(name)
+    try:
+        check_refit(cfg)
+    except ValueError as exc:
+        raise SystemExit(f"--refit-source: {exc}") from exc
+    if not 0.0 <= cfg.tie_margin <= 1.0:
+        raise SystemExit(f"--tie-margin must be in [0, 1], got {cfg.tie_margin}")
     if cfg.attempts < 1 or cfg.workers < 0:
         raise SystemExit(f"--attempts must be >= 1 and --workers >= 0, got {cfg.attempts} and {cfg.workers}")
     return cfg

@@ -8,8 +8,9 @@ untrained competence monitor, so its competence reliability is exactly 0 everywh
 
 Pools: the four quadrant models (Eq. 19), the same plus an untrained model, and the same
 plus an *anti-goal* model (a DQN trained on the negated reward: it has experienced the ring
-and beyond but learned to leave the arena). Rules: the paper's reliability, competence
-reliability, lowest RND uncertainty, highest max-Q, random.
+and beyond but learned to leave the arena). Rules: the paper's reliability, the same with a
+random draw among the members within :data:`TIE_MARGIN` of the highest reliability,
+competence reliability, lowest RND uncertainty, highest max-Q, random.
 """
 
 from __future__ import annotations
@@ -34,7 +35,9 @@ POOLS: dict[str, tuple[str, ...]] = {
     "plus_untrained": (*QUADRANTS, "untrained"),
     "plus_anti_goal": (*QUADRANTS, "anti_goal"),
 }
-RULES = ("reliability", "competence", "rnd", "max_q", "random")
+RULES = ("reliability", "reliability_ties", "competence", "rnd", "max_q", "random")
+TIE_MARGIN = 0.02
+"""``reliability_ties``: members within this of the highest reliability are tied, one drawn at random"""
 BAD_MEMBER = {"plus_untrained": "untrained", "plus_anti_goal": "anti_goal"}
 
 
@@ -147,12 +150,16 @@ def competence_monitor(agent: TrainedAgent, sampler, quadrant: int | None, cfg: 
     return mon, stats
 
 
-def switch_policy(members: list[Member], rule: str, seed: int) -> Callable[[np.ndarray], tuple]:
-    """A :class:`ReliabilitySwitch` over ``members`` with one rule; scores the chosen index."""
+def switch_policy(members: list[Member], rule: str, seed: int, ties: float = TIE_MARGIN) -> Callable[[np.ndarray], tuple]:
+    """A :class:`ReliabilitySwitch` over ``members`` with one rule; scores the chosen index.
+
+    :param ties: the ``reliability_ties`` rule's margin (``by_reliability(ties=...)``).
+    """
     g = torch.Generator().manual_seed(seed)
     monitors = [m.competence if rule == "competence" else m.paper for m in members]
     criteria = {
         "reliability": by_reliability("both"),
+        "reliability_ties": by_reliability("both", ties=ties, generator=g),
         "competence": by_reliability("both"),
         "rnd": by_rnd("both"),
         "max_q": lambda outs: torch.stack([q_values(o.output).max(-1).values for o in outs], 1),
@@ -196,12 +203,12 @@ def choice_shares(result: RolloutResult, names: tuple[str, ...], where: str) -> 
 
 
 def evaluate_pool(members: dict[str, Member], pool: str, rule: str, seed: int, ring: np.ndarray, grid: np.ndarray,
-                  record: bool) -> tuple[dict[str, float], RolloutResult]:
+                  record: bool, ties: float = TIE_MARGIN) -> tuple[dict[str, float], RolloutResult]:
     """Ring and grid roll-outs of one pool under one rule: outcomes and choice shares."""
     names = POOLS[pool]
     chosen = [members[n] for n in names]
-    rs = rollout(switch_policy(chosen, rule, seed), ring, record_trajectories=False)
-    gs = rollout(switch_policy(chosen, rule, seed), grid, record_trajectories=record)
+    rs = rollout(switch_policy(chosen, rule, seed, ties), ring, record_trajectories=False)
+    gs = rollout(switch_policy(chosen, rule, seed, ties), grid, record_trajectories=record)
     m = {**outcome(rs, "ring"), **outcome(gs, "grid"), **choice_shares(rs, names, "ring"), **choice_shares(gs, names, "grid")}
     return m, gs
 

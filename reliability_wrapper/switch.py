@@ -3,7 +3,8 @@
 Rule for ties and NaN, applied per row:
 
 - the policy with the highest criterion value is chosen;
-- on a tie the policy listed first wins (list your preferred policy first);
+- on a tie the policy listed first wins (list your preferred policy first), unless the
+  criterion breaks ties itself (``by_reliability(ties=...)`` draws among near-ties);
 - NaN ranks below every number; if every policy's value is NaN the first is chosen.
 """
 
@@ -27,11 +28,39 @@ def greedy(output: Any) -> torch.Tensor:
     return output.argmax(dim=-1)
 
 
-def by_reliability(key: str = BOTH) -> Criterion:
-    """Choose the policy whose reliability at tap ``key`` is highest (the paper's rule)."""
+def by_reliability(key: str = BOTH, ties: float = 0.0, generator: torch.Generator | None = None) -> Criterion:
+    """Choose the policy whose reliability at tap ``key`` is highest (the paper's rule).
+
+    With ``ties > 0``, every policy whose reliability is within ``ties`` of the row's highest
+    counts as tied with it, and the choice among them is drawn uniformly at random (from
+    ``generator``) instead of going to the one listed first. A deterministic, memoryless rule
+    makes the same choice each time a state repeats, so a chosen policy whose action at that
+    state keeps it there (at rest next to the goal, where every policy's reliability is about
+    the same) holds the agent there for good; a random draw among the near-ties leaves such
+    a fixed point (``docs/switching.md`` measures it). NaN reliabilities are never tied.
+
+    :param key: the tap whose reliability ranks the policies.
+    :param ties: the margin, in ``[0, 1]``; 0 (the default) is the paper's rule.
+    :param generator: the draws' CPU generator (default: a fresh one seeded 0; numpy's and
+        torch's global streams are never used).
+    :raises ValueError: for a ``ties`` outside ``[0, 1]``.
+    :raises TypeError: for a ``generator`` that is not a ``torch.Generator``.
+    """
+    if isinstance(ties, bool) or not isinstance(ties, (int, float)) or not 0.0 <= float(ties) <= 1.0:
+        raise ValueError(f"ties must be a number in [0, 1], got {ties!r}")
+    if generator is not None and not isinstance(generator, torch.Generator):
+        raise TypeError(f"generator must be a torch.Generator, got {type(generator).__name__}")
+    margin = float(ties)
+    draws = generator if generator is not None else torch.Generator().manual_seed(0)
 
     def criterion(outputs: Sequence[MonitorOutput]) -> torch.Tensor:
-        return torch.stack([_pick(o.reliability, key, RELIABILITY) for o in outputs], dim=1)
+        rel = torch.stack([_pick(o.reliability, key, RELIABILITY) for o in outputs], dim=1)
+        if margin == 0.0:
+            return rel
+        r = rel.to(torch.float64)
+        best = torch.nan_to_num(r, nan=-torch.inf).max(dim=1, keepdim=True).values
+        noise = torch.rand(r.shape, generator=draws, dtype=torch.float64).to(r.device)
+        return torch.where(r >= best - margin, 2.0 + noise, r - 2.0)  # tied above every other; NaN stays NaN
 
     return criterion
 

@@ -19,7 +19,8 @@ POOL_RUNS = [f"{p}/{r}" for p in pools.POOLS for r in pools.RULES]
 RUNS = ["full", *pointmass_full.MODELS, *POOL_RUNS]
 CLAIMS = {"a_untrained_zero", "b_fixed_range", "c_separates", "d_goal_ratio_rises", "e_switching",
           "f_competent_quadrant_models", "g_untrained_member_never_chosen",
-          "h_paper_rule_robust_to_incompetent_member", "i_competence_rule_at_least_best_single_in_every_pool"}
+          "h_paper_rule_robust_to_incompetent_member", "i_competence_rule_at_least_best_single_in_every_pool",
+          "j_tie_break_switching"}
 
 
 @pytest.fixture(scope="module")

@@ -93,3 +93,42 @@ def test_bad_construction():
     b = ReliabilityMonitor(p, SAMPLER, {"input": input_of(p), "features": p.body})
     with pytest.raises(ValueError, match="differ in their taps"):
         ReliabilitySwitch([a, b])
+
+
+def _outputs(rel):
+    """Stand-ins for MonitorOutputs: a criterion reads only ``reliability``."""
+    from types import SimpleNamespace
+
+    return [SimpleNamespace(reliability={"both": rel[:, i]}) for i in range(rel.shape[1])]
+
+
+def test_ties_draw_among_the_near_best_only():
+    rel = torch.tensor([[0.70, 0.69, 0.50, float("nan")]]).repeat(400, 1)
+    assert torch.equal(by_reliability()(_outputs(rel)), rel)  # the paper's rule: the values themselves
+    assert torch.equal(by_reliability(ties=0.0)(_outputs(rel)), rel)
+    index = choose(by_reliability(ties=0.02, generator=torch.Generator().manual_seed(3))(_outputs(rel)))
+    counts = torch.bincount(index, minlength=4).tolist()
+    assert counts[2] == 0 and counts[3] == 0  # 0.20 below, and NaN: never tied
+    assert 150 < counts[0] < 250 and counts[0] + counts[1] == 400  # about half each
+    again = choose(by_reliability(ties=0.02, generator=torch.Generator().manual_seed(3))(_outputs(rel)))
+    assert torch.equal(index, again)  # the draws come from the generator
+    wide = choose(by_reliability(ties=0.25, generator=torch.Generator().manual_seed(3))(_outputs(rel)))
+    assert torch.bincount(wide, minlength=4)[2] > 0 and torch.bincount(wide, minlength=4)[3] == 0
+    assert choose(by_reliability(ties=0.02)(_outputs(torch.full((2, 3), float("nan"))))).tolist() == [0, 0]
+    torch.manual_seed(0)
+    state = torch.get_rng_state()
+    by_reliability(ties=0.02)(_outputs(rel))  # default generator: its own, not torch's global stream
+    assert torch.equal(torch.get_rng_state(), state)
+
+
+def test_ties_in_a_switch_and_bad_margins(two):
+    obs = torch.tensor([[2.0, 2.0], [-2.0, -2.0]]).repeat(50, 1)
+    assert ReliabilitySwitch(two, criterion=by_reliability(ties=0.01))(obs).index.tolist() == [0, 1] * 50
+    mixed = ReliabilitySwitch(two, criterion=by_reliability(ties=1.0))(obs)  # everything tied: a coin per row
+    assert 0 < int(mixed.index.sum()) < 100
+    assert torch.equal(mixed.action, torch.where(mixed.index == 0, 0, 2))
+    for bad in (-0.1, 1.5, "0.1", True, float("nan")):
+        with pytest.raises(ValueError, match="ties must be a number in"):
+            by_reliability(ties=bad)
+    with pytest.raises(TypeError, match="torch.Generator"):
+        by_reliability(ties=0.1, generator=5)

@@ -57,7 +57,7 @@ def _runs(reliability: float, competence: float, best: float, bad_share: float, 
                "solved": float(solved), "own_quadrant/success_rate": 1.0 if solved else 0.5} for q in pools.QUADRANTS}
     for pool in pools.POOLS:
         for rule in pools.RULES:
-            rate = {"reliability": reliability, "competence": competence}.get(rule, 0.5)
+            rate = {"reliability": reliability, "reliability_ties": reliability, "competence": competence}.get(rule, 0.5)
             if pool == "plus_anti_goal" and rule == "reliability":
                 rate -= 0.3
             m = {"ring/success_rate": rate, "grid/success_rate": rate}
@@ -87,13 +87,14 @@ def test_verdicts_follow_the_numbers():
     c = pointmass_claims.check_claims(_agg(good), good, {0: _starts(True), 1: _starts(True)})
     assert c["e_switching"]["holds"] and c["f_competent_quadrant_models"]["holds"] and c["d_goal_ratio_rises"]["holds"]
     assert c["i_competence_rule_at_least_best_single_in_every_pool"]["holds"] and c["b_fixed_range"]["holds"]
-    assert c["g_untrained_member_never_chosen"]["holds"]
+    assert c["g_untrained_member_never_chosen"]["holds"] and c["j_tie_break_switching"]["holds"]
     assert c["h_paper_rule_robust_to_incompetent_member"]["holds"] is False  # the anti-goal pool loses 0.3
     assert c["h_paper_rule_robust_to_incompetent_member"]["reliability_ring_loss"] == pytest.approx(0.3)
     bad = copy.deepcopy(good)
     bad[1] = _runs(0.8, 0.85, 0.9, 0.1, solved=False)  # one seed: switching below the best single model
     c = pointmass_claims.check_claims(_agg(bad), bad, {0: _starts(True), 1: _starts(False)})
     assert not c["e_switching"]["holds"] and c["e_switching"]["ring_reliability_per_seed"] == [1.0, 0.8]
+    assert not c["j_tie_break_switching"]["holds"] and c["j_tie_break_switching"]["grid_reliability_ties_per_seed"] == [1.0, 0.8]
     assert not c["f_competent_quadrant_models"]["holds"] and c["f_competent_quadrant_models"]["solved"] == "4 of 8"
     assert not c["d_goal_ratio_rises"]["holds"] and not c["i_competence_rule_at_least_best_single_in_every_pool"]["holds"]
     text = pointmass_claims.markdown(_agg(bad), c, 2)

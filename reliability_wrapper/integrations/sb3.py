@@ -42,6 +42,7 @@ except ImportError as exc:  # pragma: no cover - exercised only without SB3
     ) from exc
 
 from .._validation import ReliabilityInputError, ReliabilityUpdateError
+from ._sb3_rollout import collect_policy_states, states_tensor
 from ._sb3_sidecar import load_monitor, monitor_path, monitor_settings, save_monitor, zip_path_of
 from ..monitor import ReliabilityMonitor
 from ..samplers import Sampler, ShellSampler
@@ -51,6 +52,7 @@ from ..taps import TapSpec, as_spec, input_of, output_of
 __all__ = [
     "ReliabilityCallback",
     "ReliableModel",
+    "collect_policy_states",
     "default_sampler",
     "discover_taps",
     "load_monitor",
@@ -231,6 +233,7 @@ class ReliabilityCallback(BaseCallback):
         self.last_logs: dict[str, float] = {}
         self._pending = 0
         self._due = 0  # updates owed so far: (num_timesteps - learning_starts) // train_freq
+        self._states: torch.Tensor | None = None  # what refit(states=...) draws from instead of the buffer
 
     def _init_callback(self) -> None:
         if self.model.policy is not self.monitor.policy:
@@ -258,6 +261,8 @@ class ReliabilityCallback(BaseCallback):
         the agent's current statistics (``model.get_vec_normalize_env()``); a rollout buffer
         already holds what the policy saw.
         """
+        if self._states is not None:
+            return self._states[torch.as_tensor(self.rng.integers(0, len(self._states), size=self.batch_size))]
         obs, filled = self._buffer()
         if filled == 0:
             return None
@@ -289,17 +294,19 @@ class ReliabilityCallback(BaseCallback):
         batch = self.sample()
         if batch is None:
             return False
+        logger = getattr(self.model, "_logger", None)  # an agent loaded from a zip has none until learn()
         try:
             self.last_logs = self.monitor.update(batch)
         except ReliabilityUpdateError as exc:  # refused: the estimators are exactly as before
             self.skipped += 1
-            self.logger.record("skipped_updates", self.skipped)
+            if logger is not None:
+                logger.record("skipped_updates", self.skipped)
             if self.skipped == 1:
                 warnings.warn(f"ReliabilityCallback skipped an update (counted in .skipped): {exc}", RuntimeWarning, stacklevel=3)
             return True
         self.updates += 1
-        for key, value in self.last_logs.items():
-            self.logger.record_mean(key, value)
+        for key, value in self.last_logs.items() if logger is not None else ():
+            logger.record_mean(key, value)
         return True
 
     def train(self, updates: int) -> int:
@@ -316,23 +323,38 @@ class ReliabilityCallback(BaseCallback):
                 break
         return self.updates - before
 
-    def refit(self, updates: int) -> int:
-        """Fit the estimators afresh to the policy as it is now, from the agent's current buffer.
+    def refit(self, updates: int, states: Any = None) -> int:
+        """Fit the estimators afresh to the policy as it is now, from the agent's buffer or from ``states``.
 
         Every estimator is reset to untrained
         (:meth:`~reliability_wrapper.ReliabilityMonitor.reset_estimators`), then takes
-        ``updates`` updates on batches drawn as during training (:meth:`train`). Use it after ``learn()`` (or
-        after restoring a best checkpoint): estimators trained beside a learning agent followed
-        features that kept moving, and more updates on the final buffer do not always undo that
-        (``docs/switching.md``).
+        ``updates`` updates on batches drawn as during training (:meth:`train`), from the
+        agent's current buffer or, given ``states``, from those (uniformly, with replacement).
+        Use it after ``learn()`` (or after restoring a best checkpoint): estimators trained
+        beside a learning agent followed features that kept moving, and more updates on the
+        final buffer do not always undo that; a buffer that still holds early exploration
+        makes reliability high where the final policy is not competent, and the final policy's
+        own states (:func:`~reliability_wrapper.integrations.sb3.collect_policy_states`) avoid
+        that (``docs/switching.md``).
 
         :param updates: updates to take, > 0.
+        :param states: ``(n, *obs_shape)`` observations as the policy sees them (``None``: the buffer).
         :return: the updates taken (fewer if the buffer is empty or some were refused).
+        :raises ReliabilityInputError: for empty, misshapen or non-finite ``states`` (nothing is reset).
         """
         if not (isinstance(updates, int) and updates > 0):
             raise ValueError(f"updates must be a positive int, got {updates!r}")
-        self.monitor.reset_estimators()
-        return self.train(updates)
+        if states is None:
+            self.monitor.reset_estimators()
+            return self.train(updates)
+        if getattr(self, "model", None) is None:
+            raise RuntimeError("refit(states=...) needs the agent: call it after learn() or init_callback(model)")
+        self._states = states_tensor(self.model, states)
+        try:
+            self.monitor.reset_estimators()
+            return self.train(updates)
+        finally:
+            self._states = None
 
 
 class ReliableModel:

@@ -1,0 +1,128 @@
+"""States of an SB3 agent's own policy: roll it out in an env to refit its estimators on them.
+
+A replay buffer holds every state the agent ever experienced, early exploration included.
+After a short training run that is much more than where the *deployed* policy acts, so
+estimators fitted on it are reliable where the final policy is not competent
+(``docs/switching.md``). :func:`collect_policy_states` rolls the final policy out instead
+(greedy, with an optional share of random actions for a wider cover of its paths), and
+``ReliabilityCallback.refit(updates, states=...)`` fits the estimators afresh on them::
+
+    states = collect_policy_states(model, env, steps=20_000, epsilon=0.1, seed=0)
+    callback.refit(1_000, states=states)
+
+Imports stable-baselines3 lazily (through :mod:`reliability_wrapper.integrations.sb3`).
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+import numpy as np
+import torch
+
+from .._validation import ReliabilityInputError
+
+__all__ = ["collect_policy_states", "states_tensor"]
+
+
+def _vec_env(env: Any) -> Any:
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
+
+    if isinstance(env, VecEnv):
+        return env
+    import gymnasium as gym
+
+    if isinstance(env, gym.Env):
+        return DummyVecEnv([lambda: env])
+    raise TypeError(f"env must be a gymnasium Env or an SB3 VecEnv, got {type(env).__name__}")
+
+
+def collect_policy_states(
+    model: Any,
+    env: Any,
+    steps: int,
+    *,
+    epsilon: float = 0.0,
+    seed: int = 0,
+    deterministic: bool = True,
+) -> np.ndarray:
+    """The observations the agent's own policy meets when it acts in ``env``.
+
+    The env is seeded with ``seed`` and reset, then stepped ``ceil(steps / n_envs)`` times
+    with ``model.predict(obs, deterministic=deterministic)``; in each env copy and step the
+    action is replaced, with probability ``epsilon``, by a draw from a private copy of the
+    action space (seeded from ``seed``: numpy's, torch's and the env's own action-space
+    streams are not touched). Episodes restart as the env restarts them. The observations
+    are the ones the policy was given (normalised ones under ``VecNormalize``, as in
+    training), taken before each step, so every row is a state the policy acted in.
+
+    :param model: the SB3 agent whose policy acts.
+    :param env: a gymnasium ``Env`` or an SB3 ``VecEnv`` with the agent's observation and
+        action spaces (it is seeded and reset here); typically the training distribution
+        of starts, the states where the agent will be deployed.
+    :param steps: observations to collect, > 0 (rounded up to a multiple of ``n_envs``).
+    :param epsilon: probability of a random action, in ``[0, 1]``.
+    :param seed: seeds the env and the random actions.
+    :param deterministic: passed to ``model.predict`` (greedy actions by default).
+    :return: ``(steps', *obs_shape)`` observations, in time order per step (all copies of a
+        step together), ``steps'`` being ``steps`` rounded up.
+    :raises ValueError: for a bad ``steps``, ``epsilon`` or ``seed``, or spaces that differ
+        from the agent's.
+    :raises TypeError: for an env that is neither, or a ``Dict`` observation space.
+    """
+    from stable_baselines3.common.base_class import BaseAlgorithm
+
+    if not isinstance(model, BaseAlgorithm):
+        raise TypeError(f"expected a stable-baselines3 agent, got {type(model).__name__}")
+    if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps <= 0:
+        raise ValueError(f"steps must be a positive int, got {steps!r}")
+    if isinstance(epsilon, bool) or not isinstance(epsilon, (int, float)) or not 0.0 <= float(epsilon) <= 1.0:
+        raise ValueError(f"epsilon must be a number in [0, 1], got {epsilon!r}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be an int >= 0, got {seed!r}")
+    venv = _vec_env(env)
+    if venv.observation_space.shape != model.observation_space.shape or venv.observation_space.shape is None:
+        raise ValueError(f"env observation space {venv.observation_space} differs from the agent's {model.observation_space}")
+    if venv.action_space != model.action_space:
+        raise ValueError(f"env action space {venv.action_space} differs from the agent's {model.action_space}")
+    n = venv.num_envs
+    rng = np.random.default_rng([int(seed), 0x5EED])
+    space = copy.deepcopy(model.action_space)
+    space.seed(int(rng.integers(2**31)))
+    venv.seed(int(seed))
+    obs = venv.reset()
+    if isinstance(obs, dict):
+        raise TypeError("Dict observation spaces are not supported; flatten them first")
+    seen: list[np.ndarray] = []
+    for _ in range(-(-int(steps) // n)):
+        seen.append(np.array(obs, copy=True))
+        action, _ = model.predict(obs, deterministic=deterministic)
+        action = np.array(action, copy=True)
+        if epsilon > 0:
+            for i in np.flatnonzero(rng.random(n) < epsilon):
+                action[i] = space.sample()
+        obs, _, _, _ = venv.step(action)
+    return np.concatenate(seen)
+
+
+def states_tensor(model: Any, states: Any) -> torch.Tensor:
+    """``states`` as the float tensor batch the agent's policy takes, checked.
+
+    :param model: the SB3 agent.
+    :param states: ``(n, *obs_shape)`` observations, ``n > 0`` (an array or a tensor).
+    :return: the ``(n, *obs_shape)`` tensor on the policy's device.
+    :raises ReliabilityInputError: for an empty batch, a wrong shape, or NaN / inf.
+    """
+    shape = tuple(model.observation_space.shape or ())
+    x = states.detach().cpu().numpy() if isinstance(states, torch.Tensor) else np.asarray(states)
+    if x.ndim != len(shape) + 1 or tuple(x.shape[1:]) != shape:
+        raise ReliabilityInputError(f"states must have shape (n, {', '.join(map(str, shape))}), got {x.shape}")
+    if len(x) == 0:
+        raise ReliabilityInputError("states is empty: nothing to fit the estimators on")
+    if x.dtype.kind not in "biuf":
+        raise ReliabilityInputError(f"states must be numeric, got dtype {x.dtype}")
+    if x.dtype.kind == "f" and not np.isfinite(x).all():
+        bad = int((~np.isfinite(x.reshape(len(x), -1)).all(1)).sum())
+        raise ReliabilityInputError(f"states: {bad} of {len(x)} rows contain NaN or inf")
+    return model.policy.obs_to_tensor(x)[0]
