@@ -104,8 +104,8 @@ def _outputs(rel):
 
 def test_ties_draw_among_the_near_best_only():
     rel = torch.tensor([[0.70, 0.69, 0.50, float("nan")]]).repeat(400, 1)
-    assert torch.equal(by_reliability()(_outputs(rel)), rel)  # the paper's rule: the values themselves
-    assert torch.equal(by_reliability(ties=0.0)(_outputs(rel)), rel)
+    torch.testing.assert_close(by_reliability()(_outputs(rel)), rel, equal_nan=True, rtol=0, atol=0)  # the values themselves
+    torch.testing.assert_close(by_reliability(ties=0.0)(_outputs(rel)), rel, equal_nan=True, rtol=0, atol=0)
     index = choose(by_reliability(ties=0.02, generator=torch.Generator().manual_seed(3))(_outputs(rel)))
     counts = torch.bincount(index, minlength=4).tolist()
     assert counts[2] == 0 and counts[3] == 0  # 0.20 below, and NaN: never tied
