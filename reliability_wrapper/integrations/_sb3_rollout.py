@@ -1,11 +1,12 @@
 """States of an SB3 agent's own policy: roll it out in an env to refit its estimators on them.
 
-A replay buffer holds every state the agent ever experienced, early exploration included.
-After a short training run that is much more than where the *deployed* policy acts, so
-estimators fitted on it are reliable where the final policy is not competent
-(``docs/switching.md``). :func:`collect_policy_states` rolls the final policy out instead
-(greedy, with an optional share of random actions for a wider cover of its paths), and
-``ReliabilityCallback.refit(updates, states=...)`` fits the estimators afresh on them::
+A replay buffer holds every state the agent ever experienced, early exploration included;
+after a short training run that is much more than where the *deployed* policy acts.
+:func:`collect_policy_states` rolls the final policy out instead (greedy, with an optional
+share of random actions for a wider cover of its paths), and
+``ReliabilityCallback.refit(updates, states=...)`` fits the estimators afresh on them
+(measured against the buffer on the point-mass quadrant models in ``docs/switching.md``:
+not better there)::
 
     states = collect_policy_states(model, env, steps=20_000, epsilon=0.1, seed=0)
     callback.refit(1_000, states=states)

@@ -332,10 +332,11 @@ class ReliabilityCallback(BaseCallback):
         agent's current buffer or, given ``states``, from those (uniformly, with replacement).
         Use it after ``learn()`` (or after restoring a best checkpoint): estimators trained
         beside a learning agent followed features that kept moving, and more updates on the
-        final buffer do not always undo that; a buffer that still holds early exploration
-        makes reliability high where the final policy is not competent, and the final policy's
-        own states (:func:`~reliability_wrapper.integrations.sb3.collect_policy_states`) avoid
-        that (``docs/switching.md``).
+        final buffer do not always undo that (``docs/switching.md``). ``states`` fits them on
+        other observations instead, e.g. the final policy's own roll-outs
+        (:func:`~reliability_wrapper.integrations.sb3.collect_policy_states`), without the early
+        exploration a buffer still holds (on the point-mass quadrant models that switched no
+        better than the buffer: ``docs/switching.md``).
 
         :param updates: updates to take, > 0.
         :param states: ``(n, *obs_shape)`` observations as the policy sees them (``None``: the buffer).
