@@ -37,7 +37,9 @@ def by_reliability(key: str = BOTH, ties: float = 0.0, generator: torch.Generato
     makes the same choice each time a state repeats, so a chosen policy whose action at that
     state keeps it there (at rest next to the goal, where every policy's reliability is about
     the same) holds the agent there for good; a random draw among the near-ties leaves such
-    a fixed point (``docs/switching.md`` measures it). NaN reliabilities are never tied.
+    a fixed point (``docs/switching.md`` measures it). NaN reliabilities are never tied, and
+    a reliability of exactly 0 (never trained there) is never tied with a positive one: an
+    untrained policy is drawn only where every policy reads 0.
 
     :param key: the tap whose reliability ranks the policies.
     :param ties: the margin, in ``[0, 1]``; 0 (the default) is the paper's rule.
@@ -60,7 +62,8 @@ def by_reliability(key: str = BOTH, ties: float = 0.0, generator: torch.Generato
         r = rel.to(torch.float64)
         best = torch.nan_to_num(r, nan=-torch.inf).max(dim=1, keepdim=True).values
         noise = torch.rand(r.shape, generator=draws, dtype=torch.float64).to(r.device)
-        return torch.where(r >= best - margin, 2.0 + noise, r - 2.0)  # tied above every other; NaN stays NaN
+        tied = (r >= best - margin) & ((r > 0) | (best <= 0))
+        return torch.where(tied, 2.0 + noise, r - 2.0)  # tied above every other; NaN stays NaN
 
     return criterion
 

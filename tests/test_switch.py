@@ -121,6 +121,15 @@ def test_ties_draw_among_the_near_best_only():
     assert torch.equal(torch.get_rng_state(), state)
 
 
+def test_an_untrained_policy_is_tied_only_where_every_policy_reads_zero():
+    near_zero = torch.tensor([[0.0, 0.010, 0.015]]).repeat(400, 1)  # all within the margin of the best
+    counts = torch.bincount(choose(by_reliability(ties=0.02)(_outputs(near_zero))), minlength=3).tolist()
+    assert counts[0] == 0 and counts[1] > 100 and counts[2] > 100
+    nowhere = torch.zeros(400, 3)  # nobody was trained here: every policy is tied
+    counts = torch.bincount(choose(by_reliability(ties=0.02)(_outputs(nowhere))), minlength=3).tolist()
+    assert min(counts) > 80
+
+
 def test_ties_in_a_switch_and_bad_margins(two):
     obs = torch.tensor([[2.0, 2.0], [-2.0, -2.0]]).repeat(50, 1)
     assert ReliabilitySwitch(two, criterion=by_reliability(ties=0.01))(obs).index.tolist() == [0, 1] * 50
