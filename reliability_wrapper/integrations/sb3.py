@@ -42,6 +42,7 @@ except ImportError as exc:  # pragma: no cover - exercised only without SB3
     ) from exc
 
 from .._validation import ReliabilityInputError, ReliabilityUpdateError
+from ._sb3_guard import GuardedModel
 from ._sb3_rollout import collect_policy_states, states_tensor
 from ._sb3_sidecar import load_monitor, monitor_path, monitor_settings, save_monitor, zip_path_of
 from ..monitor import ReliabilityMonitor
@@ -50,6 +51,7 @@ from ..types import SamplerLike
 from ..taps import TapSpec, as_spec, input_of, output_of
 
 __all__ = [
+    "GuardedModel",
     "ReliabilityCallback",
     "ReliableModel",
     "collect_policy_states",
@@ -479,65 +481,3 @@ class ReliableModel:
             monitor.detach()
             raise
         return cls(model, monitor=monitor)
-
-
-# -- run-time guard --------------------------------------------------------------------------
-class GuardedModel:
-    """:meth:`ReliableModel.predict` with a :class:`~reliability_wrapper.ReliabilityGuard`: the fallback acts
-    on the rows (envs) whose reliability is below the threshold, the agent everywhere else.
-
-    :param reliable: the agent and its monitor.
-    :param fallback: ``fallback(obs_tensor_rows) -> actions`` (the raw observations, before SB3's
-        ``preprocess_obs``) or a fixed action.
-    :param threshold: the guard's threshold; ``None`` until :meth:`calibrate`.
-    :param guard_kwargs: more keyword arguments of :class:`~reliability_wrapper.ReliabilityGuard`
-        (``tap``, ``kind``, ``hand_over_after``, ``hand_back_after``).
-    """
-
-    def __init__(self, reliable: ReliableModel, fallback: Any, threshold: float | None = None, **guard_kwargs: Any) -> None:
-        from ..guard import ReliabilityGuard
-
-        if not isinstance(reliable, ReliableModel):
-            raise TypeError(f"expected a ReliableModel, got {type(reliable).__name__}")
-        self.reliable = reliable
-        self.guard = ReliabilityGuard(reliable.monitor, fallback, threshold, **guard_kwargs)
-
-    def calibrate(self, observations: np.ndarray, accept: float = 0.95) -> float:
-        """Set the threshold from observations the agent was trained on (see :func:`reliability_wrapper.calibrate`).
-
-        :param observations: ``(n, *obs_shape)`` trained observations.
-        :param accept: fraction of them the guard should accept.
-        :return: the threshold.
-        """
-        return self.guard.calibrate(self.reliable.model.policy.obs_to_tensor(observations)[0], accept)
-
-    def predict(
-        self,
-        observation: np.ndarray,
-        state: tuple[np.ndarray, ...] | None = None,
-        episode_start: np.ndarray | None = None,
-        deterministic: bool = True,
-    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None, dict[str, Any]]:
-        """Like :meth:`ReliableModel.predict`, with the fallback's actions where the guard rejects.
-
-        ``episode_start`` (as SB3 passes it) also resets the guard's hysteresis for those envs.
-
-        :return: ``(action, state, info)``; ``info`` as :meth:`ReliableModel.predict` gives it plus
-            ``info["guard"]["fallback"]``, ``(n_envs,)`` bool (a 0-d array for a single observation).
-        """
-        action, state, info = self.reliable.predict(observation, state, episode_start, deterministic)
-        obs_tensor, vectorized = self.reliable.model.policy.obs_to_tensor(observation)
-        guard = self.guard
-        if episode_start is not None and np.any(episode_start):
-            guard.reset(np.flatnonzero(np.asarray(episode_start, dtype=bool).reshape(-1)))
-        values = torch.as_tensor(np.asarray(info[guard.kind][guard.tap], dtype=np.float64)).reshape(-1)
-        fallback = guard.decide(values)
-        act = np.asarray(action)
-        rows = torch.as_tensor(act if vectorized else act[None])
-        guarded = guard.apply(obs_tensor, rows, fallback).cpu().numpy().reshape(act.shape).astype(act.dtype, copy=False)
-        mask = fallback.cpu().numpy()
-        info["guard"] = {"fallback": mask if vectorized else mask.reshape(())}
-        return guarded, state, info
-
-
-__all__ += ["GuardedModel"]
