@@ -169,10 +169,11 @@ class Layout:
         where it applies.
         """
         xs = self.inputs(features)
-        if numpy_rows and xs[self.taps[0]].shape[0] <= numpy_rows:
+        rows = xs[self.taps[0]].shape[0]
+        if numpy_rows and rows <= numpy_rows:
             if self.small is False:
                 self.small = SmallBatch.of(self)
-            if self.small is not None and xs[self.taps[0]].shape[0] <= self.small.max_rows:
+            if self.small is not None and rows <= self.small.max_rows:
                 return self.small(xs, features, check)
         rs, us, xts = [], [], []
         for g in self.groups:

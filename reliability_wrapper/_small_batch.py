@@ -97,12 +97,8 @@ class _Group:
         self.w1 = np.ascontiguousarray(g.w1.numpy().T)  # (total, nets h1)
         self.b1 = g.b1.numpy().reshape(-1).copy()
         self.hidden = [(_block_diagonal(w), b.numpy().reshape(-1).copy()) for w, b in g.hidden]
-        p, out, two_h = g.wl.shape
-        last = np.zeros((p * two_h, p * out), dtype=self.w1.dtype)
-        for i in range(p):
-            last[i * two_h : (i + 1) * two_h, i * out : (i + 1) * out] = g.wl[i].numpy().T
-        self.wl, self.bl = last, g.bl.numpy().reshape(-1).copy()
-        self.pairs, self.out, self.n_rel = p, int(out), g.n_rel
+        self.wl, self.bl = _block_diagonal(g.wl), g.bl.numpy().reshape(-1).copy()  # pair i reads its [h_a; h_b]
+        self.pairs, self.out, self.n_rel = g.wl.shape[0], int(g.wl.shape[1]), g.n_rel
 
     def scores(self, xc: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None]:
         """``(reliability (N, R) before factors, uncertainty (N, U))`` from the centred ``(N, total)`` rows."""
@@ -174,12 +170,15 @@ class SmallBatch:
                     rs.append(r)
                 if u is not None:
                     us.append(u)
-            rel = self._rows(rs, self.rel_names, xcs)
-            unc = self._rows(us, self.unc_names, None)
+            rel = self._rows(rs, self.rel_names, self.layout.reorder[0], xcs)
+            unc = self._rows(us, self.unc_names, self.layout.reorder[1])
         return rel, unc
 
-    def _rows(self, parts: list[np.ndarray], names: list[str], xcs: list[np.ndarray] | None) -> dict[str, torch.Tensor]:
-        """``(N, K)`` scores -> name -> ``(N,)`` tensor (with ``"both"``, their mean, for several taps)."""
+    def _rows(self, parts: list[np.ndarray], names: list[str], reorder: bool, xcs: list[np.ndarray] | None = None) -> dict[str, torch.Tensor]:
+        """``(N, K)`` scores -> name -> ``(N,)`` tensor (with ``"both"``, their mean, for several taps).
+
+        With ``xcs`` (the groups' centred rows) the scores are reliabilities and take their far-state factors.
+        """
         if not parts:
             return {}
         s = parts[0] if len(parts) == 1 else np.concatenate(parts, 1)
@@ -195,7 +194,7 @@ class SmallBatch:
         if len(names) > s.shape[1]:
             np.multiply(np.add.reduce(s, axis=1), 1.0 / s.shape[1], out=rows[-1])
         out = {name: torch.from_numpy(row) for name, row in zip(names, rows)}
-        if self.layout.reorder[0 if xcs is not None else 1]:
+        if reorder:
             out = {k: out[k] for k in self.layout.order if k in out}
         return out
 
