@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from common import cli
+from jobs import cli
 
 COLUMNS = {
     "reliability AUROC": "reliability/auroc_inside_vs_outside",

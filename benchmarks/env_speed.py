@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 
-from common import cli
+from jobs import cli
 
 from reliability_wrapper.pointmass import N_ACTIONS, PointMassGoalEnv, PointMassVecEnv
 

@@ -9,7 +9,7 @@ recorder sits inside the bonus, so it sees only the env's own (extrinsic) reward
 the first success, the share of grid cells visited (state coverage), and curves. After
 training the policy runs ``eval_episodes`` episodes on the bare env (deterministic actions):
 success rate and extrinsic return at the end. Seeds run as independent jobs
-(``common.run_jobs``, ``--workers``); each job is one MLflow child run ``task/bonus/seedN``.
+(``jobs.run_jobs``, ``--workers``); each job is one MLflow child run ``task/bonus/seedN``.
 
 Tasks: the sparse point-mass task (``reliability_wrapper/SparsePointMass-v0``: reward 1 on reaching
 the goal disc, starts 250-350 away; coverage over a 20 x 20 grid of the arena) and gymnasium's
@@ -34,7 +34,7 @@ import torch
 
 from reliability_wrapper.integrations.mlflow import DEFAULT_TRACKING_URI, RunLogger
 
-from common import cli, run_jobs
+from jobs import cli, run_jobs
 
 BONUSES = ("none", "rnd", "reliability")
 TASKS = ("sparse_pointmass", "mountaincar")

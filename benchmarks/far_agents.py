@@ -16,7 +16,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from common import AgentConfig, train_sb3, train_torchrl
+from common import AgentConfig
+from dqn_trainers import train_sb3, train_torchrl
 from reliability_wrapper import ReliabilityMonitor
 from reliability_wrapper.pointmass import OBS_DIM, ConsistentStateSampler, ring_starts, rollout
 
@@ -59,7 +60,7 @@ def _pointmass_config(steps_scale: float) -> AgentConfig:
 
 
 def dqn_pointmass(steps_scale: float, seed: int) -> Trained:
-    """SB3 DQN on the point mass (``common.train_sb3``); trained states: its replay buffer."""
+    """SB3 DQN on the point mass (``dqn_trainers.train_sb3``); trained states: its replay buffer."""
     from reliability_wrapper.integrations.sb3 import make_monitor
 
     agent = train_sb3(_pointmass_config(steps_scale), seed, None, {"consistent": ConsistentStateSampler()})
@@ -79,7 +80,7 @@ def dqn_pointmass(steps_scale: float, seed: int) -> Trained:
 
 
 def torchrl_dqn_pointmass(steps_scale: float, seed: int) -> Trained:
-    """TorchRL DQN on the point mass (``common.train_torchrl``).
+    """TorchRL DQN on the point mass (``dqn_trainers.train_torchrl``).
 
     Trained states: 10%-greedy roll-outs of the trained Q-network from 256 training starts
     (the trainer keeps its replay buffer to itself).

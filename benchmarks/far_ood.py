@@ -38,7 +38,8 @@ import numpy as np
 import torch
 
 import far_agents
-from common import cli, set_tail_quantile
+from common import set_tail_quantile
+from jobs import cli
 from reliability_wrapper import BoxSampler, ReliabilityMonitor
 from reliability_wrapper.integrations.mlflow import DEFAULT_TRACKING_URI, RunLogger
 from reliability_wrapper.metrics import auroc

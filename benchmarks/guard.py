@@ -46,7 +46,7 @@ from reliability_wrapper.pointmass import N_ACTIONS, OBS_DIM, ConsistentStateSam
 from reliability_wrapper.pointmass import goal_seeking_policy, grid_starts, ring_starts, rollout, score_map
 from reliability_wrapper.pointmass.odd import NEAR_GOAL, map_accept_rates, odd_map, visited_regions
 
-from common import cli, run_jobs
+from jobs import cli, run_jobs
 from guard_report import KINDS, aggregate, done_when, markdown, transfer
 
 

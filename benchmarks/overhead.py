@@ -35,7 +35,7 @@ from torch import nn
 from reliability_wrapper import ReliabilityEstimator, ReliabilityMonitor, input_of
 from reliability_wrapper.fused import PackedEstimators, fused_update
 
-from common import cli
+from jobs import cli
 from reliability_wrapper.networks import DEFAULT_HIDDEN, DEFAULT_OUT
 
 

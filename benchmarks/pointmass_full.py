@@ -4,7 +4,7 @@
     python benchmarks/pointmass_full.py --quick    # every phase, small budgets, 1 seed
     mlflow ui --backend-store-uri sqlite:///mlflow.db
 
-Per seed, as independent jobs (``common.run_jobs``: worker processes or Ray tasks):
+Per seed, as independent jobs (``jobs.run_jobs``: worker processes or Ray tasks):
 
 - *full*: a DQN on the full ring with reliability and RND estimators on its input and
   features (trained from the replay buffer, never touching the DQN), evaluated before and
@@ -43,7 +43,9 @@ from reliability_wrapper.metrics import auroc, goal_ratio_by_bin, spearman
 from reliability_wrapper.pointmass import inside_arena, on_ring, outside_arena
 
 import pools
-from common import TRAINERS, AgentConfig, check_refit, cli, run_jobs, scored_policy
+from common import AgentConfig, check_refit, scored_policy
+from dqn_trainers import TRAINERS
+from jobs import cli, run_jobs
 from pointmass_claims import check_claims, markdown
 
 TAPS = ("input", "features", "both")

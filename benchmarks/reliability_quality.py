@@ -7,7 +7,7 @@
     python benchmarks/reliability_quality.py --ray 127.0.0.1:6379  # ... or as tasks on a Ray cluster
 
 Harness. Each DQN (per seed: the full ring and one quadrant model, Eq. 19) is trained
-once with ``common.train_sb3`` and cached (``--cache``) with its replay
+once with ``dqn_trainers.train_sb3`` and cached (``--cache``) with its replay
 observations. Every estimator setting is then trained offline on those stored
 observations through the frozen Q-network (a :class:`ReliabilityMonitor` per setting,
 reliability and RND side by side on the same batches) and scored on start states:
@@ -42,7 +42,9 @@ from reliability_wrapper.integrations.mlflow import DEFAULT_TRACKING_URI, RunLog
 from reliability_wrapper.metrics import auroc
 from reliability_wrapper.pointmass import inside_arena, on_ring, outside_arena
 
-from common import AgentConfig, cli, run_jobs, set_tail_quantile, train_sb3
+from common import AgentConfig, set_tail_quantile
+from dqn_trainers import train_sb3
+from jobs import cli, run_jobs
 from quality_tables import FACTOR_LEVELS, KINDS, PAIRS, TAPS, report
 
 POLICY_MACS = 20 * 64 + 64 * 64 + 64 * 9
@@ -171,7 +173,7 @@ def _agent_key(cfg: Config, seed: int, quadrant: int | None) -> str:
 
 
 def load_or_train(cfg: Config, seed: int, quadrant: int | None) -> Agent:
-    """The SB3 DQN of ``common.train_sb3`` (estimators off) and its replay observations."""
+    """The SB3 DQN of ``dqn_trainers.train_sb3`` (estimators off) and its replay observations."""
     from stable_baselines3 import DQN
 
     root = Path(cfg.cache)

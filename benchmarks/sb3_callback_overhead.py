@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from common import cli
+from jobs import cli
 
 AGENTS = ("dqn-pointmass", "ppo-cartpole", "sac-pendulum")
 

@@ -16,7 +16,7 @@ from pathlib import Path
 import mlflow
 import pytest
 
-import common
+import jobs
 import reliability_quality as rq
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -30,10 +30,10 @@ def _square_and_threads(x: int) -> tuple[int, int]:
 
 
 def test_run_jobs_keeps_job_order_and_one_thread_per_worker() -> None:
-    assert common.run_jobs(_square_and_threads, [(i,) for i in range(5)], workers=2) == [(i * i, 1) for i in range(5)]
-    assert [r[0] for r in common.run_jobs(_square_and_threads, [(3,)], workers=1)] == [9]
+    assert jobs.run_jobs(_square_and_threads, [(i,) for i in range(5)], workers=2) == [(i * i, 1) for i in range(5)]
+    assert [r[0] for r in jobs.run_jobs(_square_and_threads, [(3,)], workers=1)] == [9]
     with pytest.raises(ValueError, match="workers"):
-        common.run_jobs(_square_and_threads, [(1,), (2,)], workers=-1)
+        jobs.run_jobs(_square_and_threads, [(1,), (2,)], workers=-1)
 
 
 def _metrics(summary: dict) -> str:

@@ -8,6 +8,7 @@ import torch
 from torch import nn
 
 import common
+import dqn_trainers
 import pointmass_claims
 import pools
 from reliability_wrapper.pointmass import goal_seeking_policy, ring_starts
@@ -37,7 +38,7 @@ class Switchable(nn.Module):
 
 def test_keep_best_stops_when_solved_and_restores_the_best_check():
     net = Switchable()
-    keep = common.KeepBest(net, 1, 0, common.AgentConfig(check_every=1000, stop_goal_ratio=0.98))
+    keep = dqn_trainers.KeepBest(net, 1, 0, common.AgentConfig(check_every=1000, stop_goal_ratio=0.98))
     assert keep.step(999) is False and keep.ratio != keep.ratio  # no check before check_every: ratio NaN
     assert keep.step(1000) is True and keep.best == 1.0  # the controller solves its quadrant
     net.on.fill_(0.0)
@@ -48,7 +49,7 @@ def test_keep_best_stops_when_solved_and_restores_the_best_check():
 
 
 def test_keep_best_disabled_never_checks():
-    keep = common.KeepBest(Switchable(), None, 0, common.AgentConfig(stop_goal_ratio=0.0))
+    keep = dqn_trainers.KeepBest(Switchable(), None, 0, common.AgentConfig(stop_goal_ratio=0.0))
     assert not any(keep.step(n) for n in (0, 10_000, 10**6)) and keep.best_state is None
 
 
@@ -112,7 +113,7 @@ def test_trainers_untrained_and_negated_reward(framework):
 
     cfg = common.AgentConfig(framework=framework, n_envs=4, learning_starts=200, batch_size=64, estimator_batch=64,
                              estimator_every=4, check_every=400, final_estimator_updates=5, net_arch=(16, 16))
-    train = common.TRAINERS[framework]
+    train = dqn_trainers.TRAINERS[framework]
     untrained = train(cfg, 0, None, {"consistent": ConsistentStateSampler()}, steps=0)
     assert untrained.stats["train/env_steps"] == 0 and untrained.stats["train/estimator_updates"] == 0
     x = torch.zeros(3, 20)
@@ -143,7 +144,7 @@ def test_refit_trains_the_estimators_only_on_the_kept_model():
 
     cfg = common.AgentConfig(n_envs=4, learning_starts=200, batch_size=64, estimator_batch=64, estimator_every=1,
                              check_every=10**6, final_estimator_updates=7, net_arch=(16, 16), refit_estimators=True)
-    agent = common.train_sb3(cfg, 0, 1, {"consistent": ConsistentStateSampler()}, steps=600)
+    agent = dqn_trainers.train_sb3(cfg, 0, 1, {"consistent": ConsistentStateSampler()}, steps=600)
     mon = agent.monitors["consistent"]
     assert agent.stats["train/estimator_updates"] == 7  # none beside the DQN, 7 on the final buffer
     assert all(int(e.updates_) == 7 for e in (*mon.reliability.values(), *mon.rnd.values()))

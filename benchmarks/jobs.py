@@ -1,0 +1,89 @@
+"""How every benchmark runs: its config from the command line, its independent jobs serially,
+on worker processes or as Ray tasks."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import sys
+from collections.abc import Callable, Sequence
+from typing import Any, TypeVar
+
+import torch
+
+C = TypeVar("C")
+R = TypeVar("R")
+
+
+def cli(cls: type[C], argv: Sequence[str] | None = None, description: str | None = None) -> C:
+    """The one config-to-CLI path of every benchmark: a dataclass parsed by tyro.
+
+    Every field is a ``--flag`` (its docstring is the help); ``--quick`` first switches to the
+    class's ``quick_budget()`` (when it has one) and explicitly given flags still win.
+
+    :param cls: the config dataclass.
+    :param argv: arguments; ``None`` means ``sys.argv[1:]``.
+    :param description: the ``--help`` text; default the class docstring.
+    :return: the parsed config.
+    """
+    import tyro
+
+    args = list(sys.argv[1:] if argv is None else argv)
+    default = cls()
+    if "--quick" in args and hasattr(default, "quick_budget"):
+        default = dataclasses.replace(default, quick=True).quick_budget()
+    return tyro.cli(cls, args=args, default=default, description=description)
+
+
+def run_jobs(fn: Callable[..., R], jobs: Sequence[tuple], workers: int = 1, ray_address: str | None = None) -> list[R]:
+    """Run independent jobs ``fn(*job)`` serially, in worker processes, or as Ray tasks; results in job order.
+
+    Each worker is a fresh process (``spawn``, or a Ray worker) with one torch thread, so a
+    job's result depends only on its arguments: the same seeds give the same numbers
+    serially, in parallel or on a cluster. Jobs must not log to MLflow themselves: the
+    caller logs their results, so every run lands in the caller's store.
+
+    :param fn: a module-level function (picklable).
+    :param jobs: one argument tuple per job.
+    :param workers: processes to use; ``0`` means the machine's cores (ignored with Ray).
+    :param ray_address: run the jobs as Ray tasks (one CPU each) on the cluster at this
+        address (``"127.0.0.1:6379"``, ``"auto"``, ``"ray://host:10001"``); needs the ``ray``
+        extra. The cluster's workers must be able to import this repository (its root and
+        ``benchmarks/`` are put on their ``PYTHONPATH``).
+    :return: ``[fn(*job) for job in jobs]``.
+    """
+    if ray_address:
+        return _ray_jobs(fn, jobs, ray_address)
+    workers = (os.cpu_count() or 1) if workers == 0 else workers
+    if workers < 1:
+        raise ValueError(f"workers must be >= 0, got {workers}")
+    if workers == 1 or len(jobs) <= 1:
+        return [fn(*job) for job in jobs]
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp.get_context("spawn"), initializer=_one_thread) as pool:
+        futures = [pool.submit(fn, *job) for job in jobs]
+        return [f.result() for f in futures]
+
+
+def _one_thread() -> None:
+    torch.set_num_threads(1)
+
+
+def _one_thread_call(fn: Callable[..., R], *args: Any) -> R:
+    _one_thread()
+    return fn(*args)
+
+
+def _ray_jobs(fn: Callable[..., R], jobs: Sequence[tuple], address: str) -> list[R]:
+    try:
+        import ray
+    except ImportError as exc:
+        raise SystemExit("--ray needs Ray: pip install 'reliability-wrapper[ray]'") from exc
+    if not ray.is_initialized():
+        here = os.path.dirname(os.path.abspath(__file__))
+        path = os.pathsep.join([os.path.dirname(here), here, os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+        ray.init(address=address, runtime_env={"env_vars": {"PYTHONPATH": path}}, log_to_driver=False)
+    task = ray.remote(num_cpus=1)(_one_thread_call)
+    return ray.get([task.remote(fn, *job) for job in jobs])
