@@ -1,7 +1,7 @@
 """Markdown tables of ``reliability_quality.py``: AUROC, threshold transfer, the study, transfer detail.
 
 Every function reads the aggregate of one setting (metric -> {mean, std, min, max, values}
-over seeds), as ``reliability_quality.aggregate`` returns it.
+over seeds), as ``quality_metrics.aggregate`` returns it.
 """
 
 from __future__ import annotations

@@ -10,6 +10,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 
+import quality_metrics  # noqa: E402
 import reliability_quality as rq  # noqa: E402
 
 SETTINGS = ("base", "sampler=mixture")
@@ -44,7 +45,7 @@ def test_summary_has_every_metric_per_tap_kind_and_seed(quick_run):
             assert 0.0 <= agg[f"reliability/{tap}/trained_min"]["min"] and agg[f"reliability/{tap}/trained_max"]["max"] <= 1.0
         for tap in ("input", "features"):  # the far-state factor on in-distribution states: shares, nested by level
             for pre in ("", "quadrant/"):
-                below = [agg[f"{pre}reliability/{tap}/id_factor_below_{lv:g}"]["mean"] for lv in rq.FACTOR_LEVELS]
+                below = [agg[f"{pre}reliability/{tap}/id_factor_below_{lv:g}"]["mean"] for lv in quality_metrics.FACTOR_LEVELS]
                 assert 0.0 <= below[2] <= below[1] <= below[0] <= 1.0
     on_disk = json.loads((tmp / "out" / "summary.json").read_text())
     assert on_disk["aggregate"]["base"]["reliability/both/auroc_inside_vs_outside"] == summary["aggregate"]["base"]["reliability/both/auroc_inside_vs_outside"]
@@ -94,13 +95,13 @@ def test_cached_agents_are_reused_without_training(quick_run, monkeypatch):
 
 def test_threshold_and_transfer_follow_each_score_direction():
     rel_a = np.linspace(0.0, 1.0, 1001)
-    t = rq.threshold("reliability/both", rel_a, 0.95)
+    t = quality_metrics.threshold("reliability/both", rel_a, 0.95)
     assert t == pytest.approx(0.05)
-    fa, fr = rq.transfer("reliability/both", t, id_b=rel_a, ood_b=np.array([0.0, 0.01, 0.5, 0.9]))
+    fa, fr = quality_metrics.transfer("reliability/both", t, id_b=rel_a, ood_b=np.array([0.0, 0.01, 0.5, 0.9]))
     assert fa == pytest.approx(0.5) and fr == pytest.approx(0.05, abs=1e-3)
-    t = rq.threshold("rnd/both", rel_a * 10.0, 0.95)  # uncertainty: accept below
+    t = quality_metrics.threshold("rnd/both", rel_a * 10.0, 0.95)  # uncertainty: accept below
     assert t == pytest.approx(9.5)
-    fa, fr = rq.transfer("rnd/both", t, id_b=rel_a * 20.0, ood_b=np.array([100.0, 1.0]))
+    fa, fr = quality_metrics.transfer("rnd/both", t, id_b=rel_a * 20.0, ood_b=np.array([100.0, 1.0]))
     assert fa == pytest.approx(0.5) and fr == pytest.approx(0.525, abs=1e-3)  # B's larger scale rejects half
 
 
