@@ -77,6 +77,7 @@ nav:
   - Benchmarks:
       - What they measured: benchmarks.md
       - Main job summary: pointmass_full_summary.md
+      - Main job, 10 seeds: pointmass_full_summary_10seeds.md
       - Reliability quality: reliability_quality.md
       - Performance: performance.md
       - MLflow view: mlflow.md
