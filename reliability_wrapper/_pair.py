@@ -40,12 +40,38 @@ _COVERED: contextvars.ContextVar[frozenset[int]] = contextvars.ContextVar("relia
 
 
 def _finite(tensors: list[torch.Tensor]) -> bool:
-    """Whether every value of every tensor is finite: one fused max-abs over the list, one sync."""
+    """Whether every value of every tensor is finite: one fused check per device, one sync.
+
+    torch's AMP check (``_amp_foreach_non_finite_check_and_unscale_``, what ``GradScaler``
+    runs) is one kernel launch for the whole list on CPU too; its unscaling by exactly 1
+    leaves every value bit for bit as it was. Without it, one max-abs per tensor.
+    """
     tensors = [t for t in tensors if t.is_floating_point() and t.numel()]
     if not tensors:
         return True
     with torch.no_grad():
-        return bool(torch.stack(torch._foreach_norm(tensors, math.inf)).isfinite().all())
+        if not _AMP_CHECK:
+            return bool(torch.stack(torch._foreach_norm(tensors, math.inf)).isfinite().all())
+        by_device: dict[torch.device, list[torch.Tensor]] = {}
+        for t in tensors:
+            by_device.setdefault(t.device, []).append(t)
+        flags = []
+        for device, ts in by_device.items():
+            found = torch.zeros((), device=device)
+            torch._amp_foreach_non_finite_check_and_unscale_(ts, found, _one(device))
+            flags.append(found)
+        return not bool(flags[0] if len(flags) == 1 else torch.stack([f.cpu() for f in flags]).any())
+
+
+_AMP_CHECK = hasattr(torch, "_amp_foreach_non_finite_check_and_unscale_")
+_ONES: dict[torch.device, torch.Tensor] = {}
+
+
+def _one(device: torch.device) -> torch.Tensor:
+    one = _ONES.get(device)
+    if one is None:
+        one = _ONES[device] = torch.ones((), device=device)
+    return one
 
 
 _dtype = operator.attrgetter("dtype")

@@ -71,14 +71,36 @@ __all__ = ["PackedEstimators", "all_finite", "fused_update", "mlp_layers"]
 Terms = dict[tuple[str, str], dict[str, torch.Tensor]]
 
 
-def _group_terms(pairs: list[Pair], taps: list[str], xs: Mapping[str, torch.Tensor], n: int, stats: Mapping[str, Stats]) -> Terms:
+def _frozen_pack(pairs: list[Pair], offsets: Mapping[str, tuple[int, int]], total: int, stats: Mapping[str, Stats], cache: dict[Any, Any]) -> Any:
+    """:func:`pack` of the frozen side, reused while its weights are unchanged (version and storage).
+
+    Frozen networks never train, so their packed copy only goes stale when a user changes
+    them (``load_state_dict``, ``.to()``, an in-place edit) or, on a tap whose statistics
+    refold a frozen first layer, every update (then nothing is cached).
+    """
+    if any(pr.tap in stats and not pr.reads_z for pr in pairs):
+        return pack(pairs, "frozen", offsets, total, stats)
+    key = (tuple(id(pr.est) for pr in pairs), tuple(sorted(offsets.items())), total)
+    hit = cache.get(key)
+    if hit is not None and not hit[0].changed():
+        return hit[1]
+    watch = TensorKey([t for pr in pairs for m in pr.frozen for t in m.parameters()])
+    watch.changed()
+    fr = pack(pairs, "frozen", offsets, total, stats)
+    cache[key] = (watch, fr)
+    return fr
+
+
+def _group_terms(
+    pairs: list[Pair], taps: list[str], xs: Mapping[str, torch.Tensor], n: int, stats: Mapping[str, Stats], cache: dict[Any, Any]
+) -> Terms:
     """Differentiable loss terms of one group's pairs on ``N`` rows, the first ``n`` trained."""
     offsets, total = offsets_of(taps, {t: xs[t].shape[1] for t in taps})
     x_t = (xs[taps[0]] if len(taps) == 1 else torch.cat([xs[t] for t in taps], 1)).t()
     act = pairs[0].act
     p, n_rel = len(pairs), sum(pr.kind == RELIABILITY for pr in pairs)
     with torch.no_grad():
-        fr = pack(pairs, "frozen", offsets, total, stats)
+        fr = _frozen_pack(pairs, offsets, total, stats, cache)
         frozen = run(fr, x_t, softsign_ if isinstance(act, nn.Softsign) else act, p)
     tr = pack(pairs, "trained", offsets, total, stats)
     trained = run(tr, x_t, F.softsign if isinstance(act, nn.Softsign) else act, p)
@@ -135,6 +157,7 @@ class PackedEstimators:
         self._signature: list[int] = []
         self._layouts: dict[tuple[bool, str | None], Layout] = {}
         self._pairs: list[Pair] | None = None
+        self._frozen: dict[Any, Any] = {}  # the loss's packed frozen networks (:func:`_frozen_pack`)
         self._untrained = True
         self.refreshes = 0
 
@@ -153,6 +176,7 @@ class PackedEstimators:
         signature = [id(x) for x in (*self._tensors, *self._modules, *layers)]  # all held here: ids stay unique
         if signature != self._signature:
             self._signature, self._watch = signature, None  # other networks or tensors: scoring's copies are rebuilt
+            self._frozen.clear()
 
     def _sync(self) -> None:
         """Scoring's copies, rebuilt when the structure changed or any parameter or buffer did (version or storage)."""
@@ -243,7 +267,7 @@ class PackedEstimators:
         rows = next(iter(xs.values())).shape[0]
         out: Terms = {}
         for pairs, taps in groups_of(self._pairs, self.taps, rows <= self.stack_rows and len(self.taps) > 1):
-            out.update(_group_terms(pairs, taps, xs, n, stats))
+            out.update(_group_terms(pairs, taps, xs, n, stats, self._frozen))
         order = [(k, t) for k, ests in ((RELIABILITY, self.reliability), (RND, self.rnd)) for t in ests]
         return {k: out[k] for k in order}
 

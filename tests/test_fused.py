@@ -246,3 +246,32 @@ def test_all_finite() -> None:
     y = x.clone()
     y[0, 0], y[1, 1] = float("inf"), -float("inf")
     assert not all_finite(y)
+
+
+@pytest.mark.parametrize("change", ["load_state_dict", "inplace", "data", "replaced"])
+def test_packed_loss_sees_every_change_of_a_frozen_network(change: str) -> None:
+    """The loss reuses its packed frozen networks between updates: any change to them must reach it."""
+    m = monitor(hidden=(16,), out_features=4)
+    g = torch.Generator().manual_seed(4)
+    obs, irr = torch.randn(64, 20, generator=g), torch.rand(64, 20, generator=g) * 2 - 1
+    for _ in range(3):
+        m.update(obs, irr)  # the packed frozen side is cached now
+    est = m.reliability["input"]
+    if change == "load_state_dict":
+        other = ReliabilityEstimator(20, hidden=(16,), out_features=4, seed=9)
+        est.reference.load_state_dict(other.reference.state_dict())
+    elif change == "inplace":
+        with torch.no_grad():
+            est.reference[0].weight.add_(0.25)
+    elif change == "data":
+        w = m.rnd["features"].target[-1].weight
+        w.data = w.data + 0.25
+    else:
+        est.reference[-1] = nn.Linear(16, 4)
+    feats = m.features(torch.cat([obs, irr]))
+    packed = m._scorer.loss(feats, 64)
+    for (kind, tap), terms in packed.items():
+        e = (m.reliability if kind == "reliability" else m.rnd)[tap]
+        f = feats[tap]
+        ref = e.loss(f[:64], f[64:]) if kind == "reliability" else e.loss(f[:64])
+        torch.testing.assert_close(terms["loss"], ref["loss"], rtol=1e-5, atol=1e-6)
