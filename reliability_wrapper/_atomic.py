@@ -74,10 +74,17 @@ def remove_stale_temporaries(path: Path) -> list[Path]:
 def write_atomic(path: Path, data: bytes) -> None:
     """Replace ``path`` by ``data`` atomically (see the module docstring).
 
+    A symbolic link is followed, as ``open(path, "w")`` would: the file it points to is
+    replaced and the link stays.
+
     :param path: the target file; its directory must exist.
     :param data: the new contents.
-    :raises OSError: if the directory is not writable (the old file stays whole).
+    :raises OSError: if the directory is not writable, or ``path`` is a directory (the old file stays whole).
     """
+    if os.path.islink(path):
+        path = Path(os.path.realpath(path))
+    if os.path.isdir(path):
+        raise IsADirectoryError(f"{path} is a directory; give the path of a file to write")
     remove_stale_temporaries(path)
     try:
         old_mode: int | None = stat.S_IMODE(os.stat(path).st_mode)

@@ -1,8 +1,29 @@
-"""Eval mode around the monitor's own policy passes, at little cost per call."""
+"""Eval mode around the monitor's own policy passes, at little cost per call; grad mode for training."""
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+import torch
 from torch import nn
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def training(fn: F) -> F:
+    """Run ``fn`` with gradients on, also when called under ``torch.no_grad()`` or ``torch.inference_mode()``.
+
+    ``torch.enable_grad()`` alone does not leave inference mode, where no tensor records a graph.
+    """
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        with torch.inference_mode(False), torch.enable_grad():
+            return fn(*args, **kwargs)
+
+    return wrapper  # type: ignore[return-value]
 
 
 class ModuleList:

@@ -28,6 +28,7 @@ from torch import nn
 
 from ._validation import ReliabilityInputError, ReliabilityUpdateError, as_batch, check_estimator_config
 from ._adam import step_all
+from ._keep import AtomicLoad
 from ._staleness import generation
 from .networks import first_parameter
 
@@ -258,7 +259,7 @@ def _steps(steps: Sequence[tuple[PairEstimator, Mapping[str, torch.Tensor]]], sn
     return values
 
 
-class PairEstimator(nn.Module):
+class PairEstimator(AtomicLoad):
     """A frozen network and a trained one reading the same input.
 
     Subclasses set ``trained_name`` (the attribute of the trained network), build both
@@ -272,7 +273,17 @@ class PairEstimator(nn.Module):
         first_parameter(trained, self.trained_name)
         self.in_features = in_features
         self.register_buffer("updates_", torch.zeros((), dtype=torch.int64))
-        self.optimizer = torch.optim.Adam(trained.parameters(), lr=lr, fused=True)  # one kernel per step
+        self.optimizer = torch.optim.Adam(trained.parameters(), lr=float(lr), fused=True)  # one kernel per step
+
+    def _apply(self, fn: Callable[..., Any], recurse: bool = True) -> PairEstimator:
+        """``.to()``, ``.double()``, ...: Adam's moments follow their parameters' device and dtype (its step count only the device)."""
+        super()._apply(fn, recurse)
+        optimizer = self.__dict__.get("optimizer")  # absent while a subclass builds its networks
+        for p, st in optimizer.state.items() if optimizer is not None else ():
+            for k, v in st.items():
+                if isinstance(v, torch.Tensor) and (v.device != p.device or (k != "step" and v.dtype != p.dtype)):
+                    st[k] = v.to(device=p.device) if k == "step" else v.to(device=p.device, dtype=p.dtype)
+        return self
 
     @property
     def device(self) -> torch.device:
@@ -288,6 +299,8 @@ class PairEstimator(nn.Module):
     def _check_train(self, x: Any, name: str) -> torch.Tensor:
         """A training batch: as :meth:`_check`, and never empty (a mean over no rows is NaN)."""
         x = self._check(x, name)
+        if x.is_inference():  # made under torch.inference_mode(): autograd cannot save it for backward
+            x = x.clone()
         if x.shape[0] == 0:
             raise ReliabilityInputError(f"{name}: an update needs a non-empty batch, got shape {tuple(x.shape)}")
         return x

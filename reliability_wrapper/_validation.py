@@ -24,7 +24,8 @@ is refused, ``8.7`` is not rounded).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+import numbers
+from collections.abc import Iterable, Mapping
 from typing import Any
 
 import torch
@@ -104,13 +105,26 @@ class ReliabilityUpdateError(ReliabilityInputError):
     """A training batch that would leave an estimator's weights non-finite; nothing was changed."""
 
 
+def _scalar(x: Any) -> Any:
+    """A 0-d tensor (or one-element numpy array) as its Python number; anything else unchanged."""
+    if isinstance(x, torch.Tensor) and x.dim() == 0 and x.dtype != torch.bool and not x.is_complex():
+        return x.item()
+    return x
+
+
+def _is_bool(x: Any) -> bool:
+    return isinstance(x, bool) or type(x).__name__ == "bool_" or (isinstance(x, torch.Tensor) and x.dtype == torch.bool)
+
+
 def _is_real(x: Any) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool)
+    """A real number of any library (Python, numpy scalar, 0-d tensor), not a bool or a string."""
+    return isinstance(x, numbers.Real) and not _is_bool(x)
 
 
 def check_number(name: str, value: Any, *, low: float = 0.0, inclusive: bool = True, high: float = math.inf) -> float:
     """A finite real hyper-parameter in ``[low, high]`` (``(low, high]`` when not ``inclusive``).
 
+    Python numbers, numpy scalars and 0-d tensors are accepted; bools and strings are not.
     NaN fails every comparison, so ``value < 0`` alone would let it through: the
     finiteness test comes first.
 
@@ -122,6 +136,7 @@ def check_number(name: str, value: Any, *, low: float = 0.0, inclusive: bool = T
     :return: ``value`` as a float.
     :raises ValueError: for a non-number, NaN, inf, or a value out of range.
     """
+    value = _scalar(value)
     if not _is_real(value):
         raise ValueError(f"{name} must be a real number, got {value!r} ({type(value).__name__})")
     value = float(value)
@@ -133,21 +148,52 @@ def check_number(name: str, value: Any, *, low: float = 0.0, inclusive: bool = T
     return value
 
 
+def check_int(name: str, value: Any, *, low: int = 1, high: int | None = None) -> int:
+    """An int (Python, numpy or 0-d tensor) in ``[low, high]``; ``True``, ``8.7``, ``"8"`` are refused, not rounded."""
+    v = _scalar(value)
+    if _is_bool(v) or not isinstance(v, numbers.Integral) or v < low or (high is not None and v > high):
+        bound = f"an int >= {low}" if high is None else f"an int in [{low}, {high}]"
+        raise ValueError(f"{name} must be {bound}, got {value!r} ({type(value).__name__})")
+    return int(v)
+
+
 def check_size(name: str, value: Any) -> int:
     """A positive int layer width (``True``, ``8.7``, ``"8"`` are refused, not rounded)."""
-    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-        raise ValueError(f"{name} must be a positive int, got {value!r} ({type(value).__name__})")
-    return int(value)
+    try:
+        return check_int(name, value)
+    except ValueError:
+        raise ValueError(f"{name} must be a positive int, got {value!r} ({type(value).__name__})") from None
 
 
 def check_sizes(name: str, value: Any) -> tuple[int, ...]:
-    """A sequence of positive int layer widths, e.g. ``(8, 8)`` or ``[]``.
+    """A sequence of positive int layer widths, e.g. ``(8, 8)``, ``[]`` or a 1-d integer array.
 
     A string is refused although it is a sequence (``"16"`` would read as ``[1, 6]``).
     """
-    if isinstance(value, (str, bytes)) or not isinstance(value, Sequence):
+    if getattr(value, "ndim", None) == 1 and callable(getattr(value, "tolist", None)):  # a 1-d numpy array or tensor
+        value = value.tolist()
+    if isinstance(value, (str, bytes, Mapping, set, frozenset, torch.Tensor)) or not isinstance(value, Iterable):
         raise ValueError(f"{name} must be a sequence of positive ints such as (8, 8), got {value!r}")
     return tuple(check_size(f"{name}[{i}]", v) for i, v in enumerate(value))
+
+
+def check_flag(name: str, value: Any) -> bool:
+    """A bool (Python or numpy); a string such as ``"False"`` is refused, not read as true."""
+    if _is_bool(value) and not isinstance(value, torch.Tensor):
+        return bool(value)
+    raise ValueError(f"{name} must be True or False, got {value!r} ({type(value).__name__})")
+
+
+#: the largest seed accepted: torch's generators take 64-bit seeds, manifests store them as JSON ints
+MAX_SEED = 2**63 - 1
+
+
+def check_seed(name: str, value: Any) -> int:
+    """A seed: an int in ``[0, 2**63 - 1]`` (numpy ints and 0-d tensors accepted)."""
+    try:
+        return check_int(name, value, low=0, high=MAX_SEED)
+    except ValueError:
+        raise ValueError(f"{name} must be a non-negative int below 2**63, got {value!r}") from None
 
 
 def check_estimator_config(

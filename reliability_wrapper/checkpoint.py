@@ -41,6 +41,7 @@ from safetensors.torch import save as st_save
 from torch import nn
 
 from ._atomic import write_atomic
+from ._keep import kept_on_error
 from ._version import __version__
 from .estimator import ReliabilityEstimator
 from .monitor import ReliabilityMonitor
@@ -137,7 +138,8 @@ def save_checkpoint(module: nn.Module, path: str | os.PathLike[str], *, bind: Ma
     data = st_save(tensors, metadata={"manifest": json.dumps(manifest, sort_keys=True, allow_nan=False)})
     directory = path.parent if str(path.parent) else Path(".")
     if not directory.is_dir():
-        raise FileNotFoundError(f"checkpoint directory {directory} does not exist")
+        what = "is a file, not a directory" if directory.exists() else "does not exist"
+        raise FileNotFoundError(f"checkpoint directory {directory} {what}")
     write_atomic(path, data)
     return path
 
@@ -162,6 +164,8 @@ def _check_manifest(path: Path, manifest: Any) -> dict[str, Any]:
 
 
 def _read(path: Path, verify_reference: bool = True) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    if path.is_dir():
+        raise IsADirectoryError(f"{path} is a directory, not a checkpoint file")
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}")
     if path.stat().st_size == 0:
@@ -317,13 +321,14 @@ def _load(path: Path, into: nn.Module | None, bind: Mapping[str, str] | None, ve
         diff = _differences(_without_seeds(config), _without_seeds(mine))
         raise CheckpointError(f"{path}: configuration differs from the module's ({diff}); build the module with the checkpoint's settings")
     optim = _optimizer_states(path, into, tensors)
-    into.load_state_dict(saved, strict=True)
-    for est, state in optim:
-        groups = est.optimizer.state_dict()["param_groups"]
-        est.optimizer.load_state_dict({"state": state, "param_groups": groups})
-    if isinstance(into, ReliabilityMonitor) and _GENERATOR in tensors:
-        into.generator.set_state(tensors[_GENERATOR])
-    _adopt_seeds(into, config)
+    with kept_on_error(into):  # an error or interrupt from here on leaves the module as it was
+        into.load_state_dict(saved, strict=True)
+        for est, state in optim:
+            groups = est.optimizer.state_dict()["param_groups"]
+            est.optimizer.load_state_dict({"state": state, "param_groups": groups})
+        if isinstance(into, ReliabilityMonitor) and _GENERATOR in tensors:
+            into.generator.set_state(tensors[_GENERATOR])
+        _adopt_seeds(into, config)
     return into
 
 

@@ -15,7 +15,9 @@ from typing import Any
 import torch
 from torch import nn
 
+from ._eval import training
 from ._pair import PairEstimator, check_config
+from ._validation import check_flag
 from .networks import DEFAULT_HIDDEN, DEFAULT_OUT, mlp, resolve_seed, seeded
 from .standardizer import RunningStandardizer
 
@@ -138,6 +140,9 @@ class ReliabilityEstimator(PairEstimator):
         in_features, hidden, out_features = check_config(
             in_features, hidden, out_features, lr, lam=lam, p=p, forget_weight=forget_weight,
             far_decay=far_decay, stats_momentum=stats_momentum,
+        )
+        later_bias, standardize, far_in_loss = (
+            check_flag(n, v) for n, v in (("later_bias", later_bias), ("standardize", standardize), ("far_in_loss", far_in_loss))
         )
         self.seed = resolve_seed(seed)
         custom = network is not None
@@ -265,7 +270,7 @@ class ReliabilityEstimator(PairEstimator):
             "regularizer": reg,
         }
 
-    @torch.enable_grad()  # an update trains, also when called under torch.no_grad()
+    @training  # an update trains, also under torch.no_grad() or torch.inference_mode()
     def update(self, trained: Any, irrelevant: Any) -> dict[str, float]:
         """Fold ``trained`` into the running statistics, then take one Adam step on :meth:`loss`.
 

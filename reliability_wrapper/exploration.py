@@ -25,11 +25,11 @@ from typing import Any
 import torch
 from torch import nn
 
-from ._validation import as_batch
+from ._validation import as_batch, check_flag, check_number, check_seed
 from .estimator import ReliabilityEstimator
 from .keys import RELIABILITY, RND
 from .rnd import RNDEstimator
-from .samplers import ShellSampler, as_sampler, draw, observe
+from .samplers import ShellSampler, as_sampler, draw, observe, restored_on_error
 from .types import SamplerLike
 
 __all__ = ["BONUS_KINDS", "ExplorationBonus", "RunningMeanStd"]
@@ -106,9 +106,9 @@ class ExplorationBonus(nn.Module):
         super().__init__()
         if kind not in BONUS_KINDS:
             raise ValueError(f"kind must be one of {BONUS_KINDS}, got {kind!r}")
-        if obs_clip <= 0 or reward_clip <= 0:
-            raise ValueError(f"obs_clip and reward_clip must be > 0, got {obs_clip} and {reward_clip}")
-        kwargs = {"seed": int(seed), **dict(estimator_kwargs or {})}
+        obs_clip, reward_clip = check_number("obs_clip", obs_clip, inclusive=False), check_number("reward_clip", reward_clip, inclusive=False)
+        seed = check_seed("seed", seed)
+        kwargs = {"seed": seed, **dict(estimator_kwargs or {})}
         self.kind = kind
         if kind == RELIABILITY:
             self.sampler = as_sampler(sampler) if sampler is not None else ShellSampler((int(in_features),))
@@ -119,7 +119,7 @@ class ExplorationBonus(nn.Module):
         self.in_features = int(in_features)
         if normalize_obs is None:
             normalize_obs = getattr(self.estimator, "standardizer", None) is None
-        self.normalize_obs = bool(normalize_obs)
+        self.normalize_obs = check_flag("normalize_obs", normalize_obs)
         self.obs_clip = float(obs_clip)
         self.reward_clip = float(reward_clip)
         self.obs_rms = RunningMeanStd((self.in_features,))
@@ -211,10 +211,14 @@ class ExplorationBonus(nn.Module):
     def update(self, obs: Any) -> dict[str, float]:
         """One optimiser step of the estimator (its own ``update``) on a batch of the agent's observations.
 
+        All or nothing: if the step is refused (or anything else fails), the fitted sampler's
+        statistics and the generator are restored with the estimator.
+
         :param obs: ``(batch, *obs_shape)`` observations the agent visited.
         :return: the loss terms as floats.
         """
-        return self.estimator.update(*self._inputs(obs))
+        with restored_on_error(self.sampler, self.generator):
+            return self.estimator.update(*self._inputs(obs))
 
     def extra_repr(self) -> str:
         return f"kind={self.kind!r}, in_features={self.in_features}, normalize_obs={self.normalize_obs}"

@@ -58,6 +58,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from ._eval import training
 from ._packing import Pair, Stats, distance, groups_of, mlp_layers, pack, pairs_of, run, softsign_, standardizer_of
 from ._scoring import Layout, offsets_of
 from ._staleness import TensorKey, generation
@@ -267,7 +268,7 @@ def _check_finite(x: torch.Tensor, parts: Mapping[str, torch.Tensor]) -> None:
             as_batch(part, features=part.shape[1], dtype=part.dtype, device=part.device, name=name)
 
 
-@torch.enable_grad()  # an update trains, also when called under torch.no_grad()
+@training  # an update trains, also under torch.no_grad() or torch.inference_mode()
 def fused_update(est: ReliabilityEstimator, trained: Any, irrelevant: Any) -> dict[str, float]:
     """:meth:`ReliabilityEstimator.update` through the packed trainer (one estimator).
 

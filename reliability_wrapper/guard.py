@@ -26,6 +26,7 @@ states it needs and how far it moves across seeds.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -33,6 +34,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ._validation import check_int, check_number
 from .keys import BOTH, RELIABILITY, RND
 from .monitor import MonitorOutput, ReliabilityMonitor
 from .switch import greedy
@@ -50,9 +52,10 @@ def _check_kind(kind: str) -> str:
 
 
 def _check_accept(accept: float) -> float:
-    if not (isinstance(accept, (int, float)) and 0.0 < float(accept) <= 1.0):
-        raise ValueError(f"accept must be a fraction in (0, 1], got {accept!r}")
-    return float(accept)
+    try:
+        return check_number("accept", accept, inclusive=False, high=1.0)
+    except ValueError:
+        raise ValueError(f"accept must be a fraction in (0, 1], got {accept!r}") from None
 
 
 def threshold_for(scores: Any, accept: float = 0.95, kind: str = RELIABILITY) -> float:
@@ -103,6 +106,7 @@ def calibrate(
     :return: the threshold (see :func:`threshold_for`).
     """
     tap = _default_tap(monitor, tap, kind)
+    batch_size = check_int("batch_size", batch_size)
     x = torch.as_tensor(states)
     scores = [_values(monitor.score(x[i : i + batch_size]), tap, kind) for i in range(0, x.shape[0], batch_size)]
     return threshold_for(torch.cat(scores) if scores else torch.empty(0), accept, kind)
@@ -124,6 +128,18 @@ def accept_rates(accepted: Any, regions: Mapping[str, Any]) -> dict[str, dict[st
         n = int(m.sum())
         out[name] = {"n": float(n), "accept_rate": float(acc[m].mean()) if n else float("nan")}
     return out
+
+
+def _env_ids(env_ids: Any, values: torch.Tensor) -> torch.Tensor:
+    """``env_ids`` as distinct non-negative integer indices, one per row of ``values``."""
+    ids = torch.as_tensor(env_ids, device=values.device).reshape(-1)
+    if ids.dtype == torch.bool or ids.is_floating_point() or ids.is_complex():
+        raise ValueError(f"env_ids must be integer env indices, got dtype {ids.dtype}")
+    if ids.shape != values.shape:
+        raise ValueError(f"env_ids must have one entry per row ({values.numel()}), got shape {tuple(ids.shape)}")
+    if ids.numel() and (int(ids.min()) < 0 or ids.unique().numel() != ids.numel()):
+        raise ValueError(f"env_ids must be distinct non-negative indices (one row per env), got {ids.tolist()[:16]}")
+    return ids.long()
 
 
 def _default_tap(monitor: ReliabilityMonitor, tap: str | None, kind: str) -> str:
@@ -202,9 +218,10 @@ class ReliabilityGuard:
     ) -> None:
         if not isinstance(monitor, ReliabilityMonitor):
             raise TypeError(f"monitor must be a ReliabilityMonitor, got {type(monitor).__name__}")
-        for name, value in (("hand_over_after", hand_over_after), ("hand_back_after", hand_back_after)):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be a positive int, got {value!r}")
+        try:
+            hand_over_after, hand_back_after = check_int("hand_over_after", hand_over_after), check_int("hand_back_after", hand_back_after)
+        except ValueError as exc:
+            raise ValueError(str(exc).replace("an int >= 1", "a positive int")) from None
         self.monitor = monitor
         self.fallback = fallback
         self.kind = _check_kind(kind)
@@ -223,16 +240,15 @@ class ReliabilityGuard:
         self._fresh: torch.Tensor | None = None  # no decision since reset
 
     # -- thresholds ----------------------------------------------------------------
-    @staticmethod
-    def _check_threshold(threshold: float) -> float:
-        t = float(threshold)
-        if t != t:
-            raise ValueError("threshold must be a number, got NaN")
-        return t
+    def _check_threshold(self, threshold: float) -> float:
+        """A finite number: a reliability in ``[0, 1]``, an RND uncertainty ``>= 0`` (others decide every row alike)."""
+        if self.kind == RELIABILITY:
+            return check_number("threshold", threshold, high=1.0)
+        return check_number("threshold", threshold)
 
     def calibrate(self, states: Any, accept: float = 0.95) -> float:
         """Set :attr:`threshold` from trained states (see :func:`calibrate`) and return it."""
-        self.threshold = calibrate(self.monitor, states, accept, tap=self.tap, kind=self.kind)
+        self.threshold = self._check_threshold(calibrate(self.monitor, states, accept, tap=self.tap, kind=self.kind))
         return self.threshold
 
     # -- state -----------------------------------------------------------------------
@@ -293,9 +309,7 @@ class ReliabilityGuard:
         """
         v = torch.as_tensor(values).reshape(-1)
         low = self.low(v)
-        ids = None if env_ids is None else torch.as_tensor(env_ids, dtype=torch.long, device=v.device).reshape(-1)
-        if ids is not None and ids.shape != v.shape:
-            raise ValueError(f"env_ids must have one entry per row ({v.numel()}), got shape {tuple(ids.shape)}")
+        ids = None if env_ids is None else _env_ids(env_ids, v)
         if self.stateless and ids is None and self._fresh is not None and self._fresh.numel() != v.numel():
             self.reset()  # k = m = 1 decides from each row's own score: nothing to keep across batch sizes
         self._state(v.numel(), v.device, ids)
@@ -348,6 +362,17 @@ class ReliabilityGuard:
         x = obs if isinstance(obs, torch.Tensor) else torch.as_tensor(obs)
         out = self.monitor.score(x)
         values = _values(out, self.tap, self.kind)
-        fallback = self.decide(values, env_ids)
-        actions = self.apply(x, torch.as_tensor(self.act(out.output)), fallback)
+        actions = torch.as_tensor(self.act(out.output))
+        kept = self._saved()
+        try:  # a failing fallback leaves the hysteresis state and the counts as they were
+            fallback = self.decide(values, env_ids)
+            actions = self.apply(x, actions, fallback)
+        except BaseException:
+            self._mode, self._run, self._fresh, self.counts = kept
+            raise
         return GuardOutput(actions, fallback, values, out)
+
+    def _saved(self) -> tuple[torch.Tensor | None, torch.Tensor | None, torch.Tensor | None, GuardCounts]:
+        """Copies of the hysteresis state and the counts, for :meth:`__call__` to put back."""
+        clone = lambda t: None if t is None else t.clone()  # noqa: E731
+        return clone(self._mode), clone(self._run), clone(self._fresh), dataclasses.replace(self.counts)

@@ -7,7 +7,6 @@ Sign convention: ``reliability`` is larger = more trustworthy, in ``[0, 1]``;
 from __future__ import annotations
 
 import contextlib
-import copy
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -15,16 +14,17 @@ from typing import Any
 import torch
 from torch import nn
 
-from ._validation import ReliabilityInputError
+from ._validation import MAX_SEED, ReliabilityInputError, check_flag, check_int
 from .estimator import ReliabilityEstimator
 from .keys import BOTH, INPUT, RELIABILITY, RND, flat_key, term_key
 from ._pair import restoring, train_step
-from ._eval import EvalMode, ModuleList
+from ._keep import AtomicLoad
+from ._eval import EvalMode, ModuleList, training
 from .fused import PackedEstimators, all_finite
 from .rnd import RNDEstimator
-from .samplers import as_sampler, draw, observe
+from .samplers import as_sampler, draw, observe, restored_on_error
 from .types import SamplerLike
-from .taps import TapModifiedError, TapSet, TapSpec, input_of
+from .taps import TapError, TapModifiedError, TapSet, TapSpec, input_of
 
 
 
@@ -68,7 +68,7 @@ def _flatten(x: torch.Tensor) -> torch.Tensor:
     return x.flatten(1) if x.dim() > 2 else x
 
 
-class ReliabilityMonitor(nn.Module):
+class ReliabilityMonitor(AtomicLoad):
     """Watch one policy at named taps with one estimator per tap and kind.
 
     The policy is not registered as a submodule: the monitor's ``state_dict`` and
@@ -120,7 +120,8 @@ class ReliabilityMonitor(nn.Module):
         object.__setattr__(self, "policy", policy)
         object.__setattr__(self, "_forward", forward if forward is not None else policy)
         self.sampler = as_sampler(sampler)
-        self.seed = int(seed)
+        self.seed = check_int("seed", seed, low=0, high=MAX_SEED - 2**20)  # the estimators take seed + i
+        fused, rnd = check_flag("fused", fused), check_flag("rnd", rnd)
         self.generator = torch.Generator().manual_seed(self.seed)
         object.__setattr__(self, "_first_param", next(policy.parameters(), None))
         object.__setattr__(self, "_policy_modules", ModuleList(policy))
@@ -130,8 +131,17 @@ class ReliabilityMonitor(nn.Module):
             probe = torch.as_tensor(probe) if not isinstance(probe, torch.Tensor) else probe
             #: shape of one observation (from the sampler's draws or ``example``); batches must match it
             self.obs_shape = tuple(probe.shape[1:])
-            with torch.no_grad(), self._eval_mode():
-                _, feats = self._run(self._to_policy(probe))
+            try:
+                with torch.no_grad(), self._eval_mode():
+                    _, feats = self._run(self._to_policy(probe))
+            except TapError:
+                raise
+            except (RuntimeError, TypeError, IndexError) as exc:  # e.g. a sampler for other observations
+                source = "example" if example is not None else f"sampler {self.sampler!r}'s draws"
+                raise ReliabilityInputError(
+                    f"the policy fails on the {source} (shape {tuple(probe.shape)}): {exc}; "
+                    "does it produce this policy's observations?"
+                ) from exc
             self.feature_sizes = {name: int(_flatten(f).shape[-1]) for name, f in feats.items()}
             ekw, rkw = dict(estimator_kwargs or {}), dict(rnd_kwargs or {})
             self.reliability = nn.ModuleDict()
@@ -154,13 +164,7 @@ class ReliabilityMonitor(nn.Module):
 
     def _draw(self, n: int, generator: torch.Generator) -> torch.Tensor:
         """``n`` sampler draws, checked: a sampler's NaN is the sampler's fault, not the caller's."""
-        x = draw(self.sampler, n, generator)
-        if not all_finite(x):
-            bad = int((~torch.isfinite(x.reshape(n, -1)).all(1)).sum())
-            fitted = callable(getattr(self.sampler, "observe", None))
-            why = " (it is fitted to the trained observations: are they of a sane scale?)" if fitted else ""
-            raise ReliabilityInputError(f"sampler {self.sampler!r} returned NaN or inf in {bad} of {n} rows{why}; fix the sampler")
-        return x
+        return draw(self.sampler, n, generator, getattr(self, "obs_shape", None))
 
     def _observations(self, obs: Any, name: str = "observations", *, train: bool = False) -> torch.Tensor:
         """``obs`` as a ``(batch, *obs_shape)`` floating tensor (numpy and sequences converted).
@@ -173,6 +177,8 @@ class ReliabilityMonitor(nn.Module):
                 obs = torch.as_tensor(obs)
             except (TypeError, ValueError, RuntimeError) as exc:
                 raise ReliabilityInputError(f"{name}: cannot convert {type(obs).__name__} to a tensor ({exc})") from exc
+        if obs.device.type == "meta":
+            raise ReliabilityInputError(f"{name}: the tensor is on the meta device and holds no values; pass real observations")
         if not obs.is_floating_point():
             raise ReliabilityInputError(
                 f"{name}: expected floating-point observations (as the sampler returns), got dtype {obs.dtype}; "
@@ -191,13 +197,27 @@ class ReliabilityMonitor(nn.Module):
             raise ReliabilityInputError(f"{name}: {bad} of {len(rows)} rows contain NaN or inf; scores are undefined there")
         return obs
 
+    def _cast(self, obs: torch.Tensor, dtype: torch.dtype, name: str) -> torch.Tensor:
+        """``obs`` (checked finite) cast to ``dtype``; values beyond its range are named, not made inf."""
+        if obs.dtype == dtype:
+            return obs
+        out = obs.to(dtype)
+        if obs.is_floating_point() and torch.finfo(obs.dtype).max > torch.finfo(dtype).max and not all_finite(out):
+            rows = out.reshape(out.shape[0], -1) if out.dim() > 1 else out.reshape(1, -1)
+            bad = int((~torch.isfinite(rows).all(1)).sum())
+            raise ReliabilityInputError(
+                f"{name}: {bad} of {len(rows)} rows hold values beyond {dtype}'s range (largest {torch.finfo(dtype).max:.3g}), "
+                f"which the cast from {obs.dtype} makes inf; scale the observations (e.g. VecNormalize)"
+            )
+        return out
+
     def _to_policy(self, obs: torch.Tensor) -> torch.Tensor:
         """``obs`` on the policy's device, floating values cast to its floating dtype."""
         p = self._first_param  # the Parameter object stays when the policy moves; its device follows
         if p is None or not isinstance(obs, torch.Tensor):
             return obs
         dtype = p.dtype if obs.is_floating_point() and p.is_floating_point() else obs.dtype
-        return obs if obs.device == p.device and obs.dtype == dtype else obs.to(device=p.device, dtype=dtype)
+        return obs if obs.device == p.device and obs.dtype == dtype else self._cast(obs.to(device=p.device), dtype, "observations")
 
     def _run(self, obs: Any, checked: bool = False) -> tuple[Any, dict[str, torch.Tensor]]:
         if not checked and isinstance(obs, torch.Tensor) and obs.is_floating_point() and not all_finite(obs):
@@ -289,10 +309,9 @@ class ReliabilityMonitor(nn.Module):
         observe(self.sampler, obs)  # samplers fitted to the trained observations (ShellSampler)
         if irrelevant is None:
             irrelevant = self._draw(obs.shape[0], self.generator)
-        narrowed = irrelevant.dtype.itemsize > obs.dtype.itemsize  # a cast that may overflow: check again
         n = obs.shape[0]
-        both = torch.cat([obs, irrelevant.to(device=obs.device, dtype=obs.dtype)])
-        feats = self.features(both) if narrowed else self._features(both)  # both halves checked already
+        both = torch.cat([obs, self._cast(irrelevant.to(device=obs.device), obs.dtype, "irrelevant")])
+        feats = self._features(both)  # both halves checked (and the casts) already
         for tap, est in self.reliability.items():
             with _naming(flat_key(RELIABILITY, tap)):
                 est.observe(est._check_train(feats[tap][:n], "trained"))  # running statistics (no gradient)
@@ -327,7 +346,7 @@ class ReliabilityMonitor(nn.Module):
             feats, n = self._training_features(obs, irrelevant)
             return {(term, kind, tap): v for _, kind, tap, terms in self._terms(feats, n) for term, v in terms.items()}
 
-    @torch.enable_grad()  # an update trains, also when called under torch.no_grad()
+    @training  # an update trains, also under torch.no_grad() or torch.inference_mode()
     def update(self, obs: torch.Tensor, irrelevant: torch.Tensor | None = None) -> dict[str, float]:
         """One update of every estimator from a batch of trained observations.
 
@@ -361,18 +380,8 @@ class ReliabilityMonitor(nn.Module):
         ``observe`` method fitted (its attributes, deep-copied on entry), and the
         generator of the irrelevant draws.
         """
-        fitted = callable(getattr(self.sampler, "observe", None)) and hasattr(self.sampler, "__dict__")
-        sampler_state = copy.deepcopy(vars(self.sampler)) if fitted else None
-        generator_state = self.generator.get_state()
-        try:
-            with restoring([*self.reliability.values(), *self.rnd.values()]):
-                yield
-        except BaseException:
-            if sampler_state is not None:
-                vars(self.sampler).clear()
-                vars(self.sampler).update(sampler_state)
-            self.generator.set_state(generator_state)
-            raise
+        with restored_on_error(self.sampler, self.generator), restoring([*self.reliability.values(), *self.rnd.values()]):
+            yield
 
     def reset_estimators(self) -> None:
         """Every estimator back to untrained (:meth:`ReliabilityEstimator.reset`, :meth:`RNDEstimator.reset`).

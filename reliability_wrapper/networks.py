@@ -8,6 +8,8 @@ from typing import TypeVar
 import torch
 from torch import nn
 
+from ._validation import check_seed
+
 T = TypeVar("T")
 
 #: Default estimator sizes (ReliabilityEstimator and RNDEstimator): two hidden layers of 8, output 4.
@@ -75,9 +77,7 @@ def resolve_seed(seed: int | None) -> int:
     """Return ``seed``, or draw one from torch's global generator when it is ``None``."""
     if seed is None:
         return int(torch.randint(0, 2**31 - 1, (1,)).item())
-    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
-        raise ValueError(f"seed must be a non-negative int or None, got {seed!r}")
-    return seed
+    return check_seed("seed", seed)
 
 
 def seeded(seed: int, build: Callable[[], T]) -> T:

@@ -12,6 +12,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from ._eval import training
 from ._pair import PairEstimator, check_config
 from .networks import DEFAULT_HIDDEN, DEFAULT_OUT, mlp, resolve_seed, seeded
 
@@ -106,7 +107,7 @@ class RNDEstimator(PairEstimator):
         """The predictor's distillation loss on trained states: ``{"loss"}``."""
         return {"loss": self(self._check_train(trained, "trained")).mean()}
 
-    @torch.enable_grad()  # an update trains, also when called under torch.no_grad()
+    @training  # an update trains, also under torch.no_grad() or torch.inference_mode()
     def update(self, trained: Any) -> dict[str, float]:
         """Take one Adam step on the predictor; the target never changes.
 

@@ -9,12 +9,16 @@ ships one in ``reliability_wrapper.pointmass``.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import contextlib
+import copy
+import math
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 import numpy as np
 import torch
 
+from ._validation import ReliabilityInputError, check_number
 from .types import Sampler, SamplerLike
 
 
@@ -82,9 +86,7 @@ class GaussianSampler:
         self.std = _as_float_tensor(std, "std").expand(self.mean.shape).clone()
         if bool((self.std < 0).any()):
             raise ValueError("std must be >= 0")
-        if widen <= 0:
-            raise ValueError(f"widen must be > 0, got {widen}")
-        self.widen = float(widen)
+        self.widen = check_number("widen", widen, inclusive=False)
         self.dtype = dtype
 
     @classmethod
@@ -166,13 +168,22 @@ class ShellSampler:
     @torch.no_grad()
     def observe(self, obs: Any) -> None:
         """Fold a batch of trained observations ``(n, *shape)`` into the running statistics."""
-        x = torch.as_tensor(obs).detach().to("cpu", torch.float64).reshape(-1, self.mean.numel())
+        x = torch.as_tensor(obs).detach().to("cpu", torch.float64)
+        if tuple(x.shape) != self.shape and (x.dim() == 0 or math.prod(x.shape[1:]) != self.mean.numel()):  # rows, or one observation
+            raise ReliabilityInputError(f"ShellSampler.observe: expected observations of shape (n, {', '.join(map(str, self.shape))}), got {tuple(x.shape)}")
+        x = x.reshape(-1, self.mean.numel())
         if x.shape[0] == 0:
             return
         rate = max(1.0 / (self.count + 1), self.momentum)
         delta = x.mean(0) - self.mean
-        self.mean += rate * delta
-        self.var = (1 - rate) * self.var + rate * x.var(0, unbiased=False) + rate * (1 - rate) * delta.square()
+        mean = self.mean + rate * delta
+        var = (1 - rate) * self.var + rate * x.var(0, unbiased=False) + rate * (1 - rate) * delta.square()
+        if not bool(torch.isfinite(mean).all() & torch.isfinite(var).all()):
+            raise ReliabilityInputError(
+                "ShellSampler.observe: the observations are non-finite or too large for running statistics "
+                "(their variance overflows); the statistics are unchanged"
+            )
+        self.mean, self.var = mean, var
         self.count += 1
 
     def std(self) -> torch.Tensor:
@@ -199,7 +210,7 @@ class MixtureSampler:
         if not samplers:
             raise ValueError("MixtureSampler needs at least one sampler")
         w = torch.tensor(weights if weights is not None else [1.0] * len(samplers), dtype=torch.float64)
-        if w.shape != (len(samplers),) or bool((w < 0).any()) or float(w.sum()) <= 0:
+        if w.shape != (len(samplers),) or not bool(torch.isfinite(w).all()) or bool((w < 0).any()) or float(w.sum()) <= 0:
             raise ValueError(f"weights must be {len(samplers)} non-negative numbers with a positive sum, got {weights}")
         self.samplers = list(samplers)
         self.weights = w / w.sum()
@@ -229,13 +240,54 @@ def observe(sampler: Any, obs: Any) -> None:
         fold(obs)
 
 
-def draw(sampler: Sampler, n: int, generator: torch.Generator) -> torch.Tensor:
-    """Call ``sampler`` and check what it returned."""
+@contextlib.contextmanager
+def restored_on_error(sampler: Any, generator: torch.Generator) -> Iterator[None]:
+    """Put back what the block changed in ``sampler``'s fitted statistics and ``generator`` if it raises.
+
+    A sampler with an ``observe`` method (e.g. :class:`ShellSampler`) has its attributes
+    deep-copied on entry; the generator's state is saved.
+
+    :param sampler: the sampler (or ``None``).
+    :param generator: the generator of its draws.
+    """
+    fitted = callable(getattr(sampler, "observe", None)) and hasattr(sampler, "__dict__")
+    state = copy.deepcopy(vars(sampler)) if fitted else None
+    generator_state = generator.get_state()
+    try:
+        yield
+    except BaseException:
+        if state is not None:
+            vars(sampler).clear()
+            vars(sampler).update(state)
+        generator.set_state(generator_state)
+        raise
+
+
+def draw(sampler: Sampler, n: int, generator: torch.Generator, shape: Sequence[int] | None = None) -> torch.Tensor:
+    """Call ``sampler`` and check what it returned: a sampler's fault is named as the sampler's, not the caller's.
+
+    :param sampler: the sampler.
+    :param n: how many states to draw.
+    :param generator: the generator it must draw from.
+    :param shape: the observation shape each row must have (``None``: any).
+    :return: ``(n, *shape)`` floating, finite states.
+    :raises ReliabilityInputError: for something that is not a tensor of ``n`` finite floating rows of ``shape``.
+    """
     x = sampler(n, generator)
     if not isinstance(x, torch.Tensor):
-        x = torch.as_tensor(np.asarray(x))
-    if x.dim() == 0 or x.shape[0] != n:
-        raise ValueError(f"sampler {sampler!r} returned shape {tuple(x.shape)}, expected ({n}, ...)")
+        try:
+            x = torch.as_tensor(np.asarray(x))
+        except (TypeError, ValueError, RuntimeError) as exc:
+            raise ReliabilityInputError(f"sampler {sampler!r} returned a {type(x).__name__}, not states ({exc})") from exc
+    if x.dim() == 0 or x.shape[0] != n or (shape is not None and tuple(x.shape[1:]) != tuple(shape)):
+        want = f"({n}, {', '.join(map(str, shape))})" if shape is not None else f"({n}, ...)"
+        raise ReliabilityInputError(f"sampler {sampler!r} returned shape {tuple(x.shape)}, expected {want}")
+    if x.device.type == "meta":
+        raise ReliabilityInputError(f"sampler {sampler!r} returned a tensor on the meta device, which holds no values")
     if not x.is_floating_point():
-        raise ValueError(f"sampler {sampler!r} returned dtype {x.dtype}; it must return floating-point states")
+        raise ReliabilityInputError(f"sampler {sampler!r} returned dtype {x.dtype}; it must return floating-point states")
+    if not (n == 0 or math.isfinite(float(x.detach().sum())) or bool(torch.isfinite(x).all())):
+        bad = int((~torch.isfinite(x.reshape(n, -1)).all(1)).sum())
+        why = " (it is fitted to the trained observations: are they of a sane scale?)" if callable(getattr(sampler, "observe", None)) else ""
+        raise ReliabilityInputError(f"sampler {sampler!r} returned NaN or inf in {bad} of {n} rows{why}; fix the sampler")
     return x

@@ -143,6 +143,9 @@ class ReliabilitySwitch:
             raise ValueError("ReliabilitySwitch needs at least one monitored policy")
         if not all(isinstance(m, ReliabilityMonitor) for m in monitors):
             raise TypeError("every policy must be wrapped in a ReliabilityMonitor")
+        shapes = {m.obs_shape for m in monitors}
+        if len(shapes) > 1:
+            raise ValueError(f"the policies take observations of different shapes {sorted(shapes)}; a switch feeds them the same batch")
         if criterion is None:
             single = [m for m in monitors if len(m.feature_sizes) == 1]
             keys = {next(iter(m.feature_sizes)) for m in single}
@@ -159,13 +162,21 @@ class ReliabilitySwitch:
     def __call__(self, obs: Any) -> SwitchOutput:
         """Score ``obs`` with every policy and take each row's action from the chosen one.
 
-        :param obs: ``(batch, ...)`` observations.
+        :param obs: ``(batch, ...)`` observations (one unbatched observation is a batch of one).
         :return: actions, chosen indices, the ``(batch, N)`` values and every policy's scores.
+        :raises ValueError: if ``act`` does not return one action per row.
         """
+        obs = self.monitors[0]._observations(obs)
+        if obs.dim() == len(self.monitors[0].obs_shape):
+            obs = obs.unsqueeze(0)  # as monitor.score does: one observation is a batch of one
         outputs = [m.score(obs) for m in self.monitors]
-        actions = torch.stack([torch.as_tensor(self.act(o.output)) for o in outputs])  # (N, batch, ...)
+        rows = obs.shape[0]
+        acts = [torch.as_tensor(self.act(o.output)) for o in outputs]
+        for i, a in enumerate(acts):
+            if a.dim() == 0 or a.shape[0] != rows or a.shape != acts[0].shape:
+                raise ValueError(f"act gave policy {i} actions of shape {tuple(a.shape)}; expected one per row ({rows}, ...), alike for every policy")
+        actions = torch.stack(acts)  # (N, batch, ...)
         values = self.criterion(outputs)
-        rows = next(iter(outputs[0].reliability.values())).shape[0]
         index = choose(values, (rows, len(self.monitors)))
         at = torch.arange(rows, device=actions.device)
         return SwitchOutput(actions[index.to(actions.device), at], index, values, outputs)
