@@ -362,15 +362,26 @@ class ReliabilityGuard:
         x = obs if isinstance(obs, torch.Tensor) else torch.as_tensor(obs)
         out = self.monitor.score(x)
         values = _values(out, self.tap, self.kind)
-        actions = torch.as_tensor(self.act(out.output))
+        actions, fallback = self.decide_and_apply(x, torch.as_tensor(self.act(out.output)), values, env_ids)
+        return GuardOutput(actions, fallback, values, out)
+
+    def decide_and_apply(self, obs: torch.Tensor, actions: Any, values: Any, env_ids: Any = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`decide` and :meth:`apply`, all or nothing: if the fallback (or anything) fails,
+        the hysteresis state and the counts are as they were before the call.
+
+        :param obs: ``(batch, ...)`` observations (the fallback reads its rows).
+        :param actions: ``(batch, ...)`` the policy's actions.
+        :param values: ``(batch,)`` scores of the guard's kind.
+        :param env_ids: see :meth:`decide`.
+        :return: ``(actions, fallback)``: the guarded actions and the rows that fell back.
+        """
         kept = self._saved()
-        try:  # a failing fallback leaves the hysteresis state and the counts as they were
+        try:
             fallback = self.decide(values, env_ids)
-            actions = self.apply(x, actions, fallback)
+            return self.apply(obs, actions, fallback), fallback
         except BaseException:
             self._mode, self._run, self._fresh, self.counts = kept
             raise
-        return GuardOutput(actions, fallback, values, out)
 
     def _saved(self) -> tuple[torch.Tensor | None, torch.Tensor | None, torch.Tensor | None, GuardCounts]:
         """Copies of the hysteresis state and the counts, for :meth:`__call__` to put back."""

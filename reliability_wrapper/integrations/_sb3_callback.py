@@ -14,9 +14,10 @@ import torch
 from stable_baselines3.common.buffers import ReplayBuffer, RolloutBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 
-from .._validation import ReliabilityUpdateError
+from .._keep import kept_on_error
+from .._validation import ReliabilityUpdateError, check_int
 from ..monitor import ReliabilityMonitor
-from ._sb3_rollout import states_tensor
+from ._sb3_rollout import policy_batch, states_tensor
 
 __all__ = ["ReliabilityCallback"]
 
@@ -60,13 +61,11 @@ class ReliabilityCallback(BaseCallback):
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose)
-        for name, value in (("train_freq", train_freq), ("batch_size", batch_size), ("gradient_steps", gradient_steps)):
-            if not (isinstance(value, int) and value > 0):
-                raise ValueError(f"{name} must be a positive int, got {value!r}")
-        if learning_starts < 0:
-            raise ValueError(f"learning_starts must be >= 0, got {learning_starts}")
-        if not (isinstance(refit_updates, int) and refit_updates >= 0):
-            raise ValueError(f"refit_updates must be an int >= 0, got {refit_updates!r}")
+        try:  # numpy ints are ints; bools, floats (NaN: never trains) and strings are refused
+            train_freq, batch_size, gradient_steps = (check_int(n, v) for n, v in (("train_freq", train_freq), ("batch_size", batch_size), ("gradient_steps", gradient_steps)))
+        except ValueError as exc:
+            raise ValueError(str(exc).replace("an int >= 1", "a positive int")) from None
+        learning_starts, refit_updates = check_int("learning_starts", learning_starts, low=0), check_int("refit_updates", refit_updates, low=0)
         self.refit_updates = refit_updates
         self.monitor = monitor
         self.train_freq, self.batch_size = train_freq, batch_size
@@ -116,7 +115,7 @@ class ReliabilityCallback(BaseCallback):
         vec_normalize = self.model.get_vec_normalize_env()
         if vec_normalize is not None and isinstance(getattr(self.model, "replay_buffer", None), ReplayBuffer):
             batch = vec_normalize.normalize_obs(batch)
-        return self.model.policy.obs_to_tensor(batch)[0]
+        return policy_batch(self.model, batch)
 
     def _on_step(self) -> bool:
         if self.num_timesteps < self.learning_starts:
@@ -189,14 +188,17 @@ class ReliabilityCallback(BaseCallback):
         """
         if not (isinstance(updates, int) and updates > 0):
             raise ValueError(f"updates must be a positive int, got {updates!r}")
-        if states is None:
-            self.monitor.reset_estimators()
-            return self.train(updates)
-        if getattr(self, "model", None) is None:
-            raise RuntimeError("refit(states=...) needs the agent: call it after learn() or init_callback(model)")
-        self._states = states_tensor(self.model, states)
-        try:
-            self.monitor.reset_estimators()
-            return self.train(updates)
+        if states is not None:
+            if getattr(self, "model", None) is None:
+                raise RuntimeError("refit(states=...) needs the agent: call it after learn() or init_callback(model)")
+            self._states = states_tensor(self.model, states)
+        rng, counts = self.rng.bit_generator.state, (self.updates, self.skipped)
+        try:  # an error or interrupt half-way gives the old fit back, not a half-reset one
+            with kept_on_error(self.monitor):
+                self.monitor.reset_estimators()
+                return self.train(updates)
+        except BaseException:
+            self.rng.bit_generator.state, (self.updates, self.skipped) = rng, counts
+            raise
         finally:
             self._states = None

@@ -11,6 +11,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from ._sb3_rollout import policy_batch
+
 __all__ = ["GuardedModel"]
 
 
@@ -42,7 +44,7 @@ class GuardedModel:
         :param accept: fraction of them the guard should accept.
         :return: the threshold.
         """
-        return self.guard.calibrate(self.reliable.model.policy.obs_to_tensor(observations)[0], accept)
+        return self.guard.calibrate(policy_batch(self.reliable.model, observations), accept)
 
     def predict(
         self,
@@ -64,10 +66,10 @@ class GuardedModel:
         if episode_start is not None and np.any(episode_start):
             guard.reset(np.flatnonzero(np.asarray(episode_start, dtype=bool).reshape(-1)))
         values = torch.as_tensor(np.asarray(info[guard.kind][guard.tap], dtype=np.float64)).reshape(-1)
-        fallback = guard.decide(values)
         act = np.asarray(action)
         rows = torch.as_tensor(act if vectorized else act[None])
-        guarded = guard.apply(obs_tensor, rows, fallback).cpu().numpy().reshape(act.shape).astype(act.dtype, copy=False)
+        guarded, fallback = guard.decide_and_apply(obs_tensor, rows, values)
+        guarded = guarded.cpu().numpy().reshape(act.shape).astype(act.dtype, copy=False)
         mask = fallback.cpu().numpy()
         info["guard"] = {"fallback": mask if vectorized else mask.reshape(())}
         return guarded, state, info

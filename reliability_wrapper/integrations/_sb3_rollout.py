@@ -107,6 +107,22 @@ def collect_policy_states(
     return np.concatenate(seen)
 
 
+def policy_batch(model: Any, observations: Any) -> torch.Tensor:
+    """``model.policy.obs_to_tensor(observations)``, as floats: what the monitor trains and scores on.
+
+    Image (``uint8``), ``MultiBinary`` and ``Discrete`` observations arrive as integers; SB3's
+    ``preprocess_obs`` casts every one of them to float itself (``/ 255``, one-hot, ...), so
+    the float cast changes nothing the policy computes, and the monitor (which refuses
+    integer batches from a caller) gets the batch it takes.
+
+    :param model: the SB3 agent.
+    :param observations: a batch as the agent's buffer or env holds it.
+    :return: a floating tensor on the policy's device.
+    """
+    x = model.policy.obs_to_tensor(observations)[0]
+    return x if not isinstance(x, torch.Tensor) or x.is_floating_point() else x.float()
+
+
 def states_tensor(model: Any, states: Any) -> torch.Tensor:
     """``states`` as the float tensor batch the agent's policy takes, checked.
 
@@ -126,4 +142,4 @@ def states_tensor(model: Any, states: Any) -> torch.Tensor:
     if x.dtype.kind == "f" and not np.isfinite(x).all():
         bad = int((~np.isfinite(x.reshape(len(x), -1)).all(1)).sum())
         raise ReliabilityInputError(f"states: {bad} of {len(x)} rows contain NaN or inf")
-    return model.policy.obs_to_tensor(x)[0]
+    return policy_batch(model, x)

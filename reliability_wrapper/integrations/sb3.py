@@ -41,7 +41,7 @@ except ImportError as exc:  # pragma: no cover - exercised only without SB3
 from .._validation import ReliabilityInputError
 from ._sb3_callback import ReliabilityCallback
 from ._sb3_guard import GuardedModel
-from ._sb3_rollout import collect_policy_states
+from ._sb3_rollout import collect_policy_states, policy_batch
 from ._sb3_sidecar import load_monitor, monitor_path, monitor_settings, save_monitor, zip_path_of
 from ..monitor import ReliabilityMonitor
 from ..samplers import Sampler, ShellSampler
@@ -245,7 +245,7 @@ class ReliableModel:
             )
         if isinstance(self.model, DQN) and not deterministic:
             action, state = self.model.predict(observation, state, episode_start, deterministic)
-            scores = self.monitor.score(obs_tensor if obs_tensor is not None else self.model.policy.obs_to_tensor(observation)[0])
+            scores = self.monitor.score(policy_batch(self.model, observation))
         else:
             with self.monitor.capture() as feats:
                 action, state = self.model.predict(observation, state, episode_start, deterministic)

@@ -371,8 +371,8 @@ class ReliabilityGuardModule(TensorDictModuleBase):
         """
         shape = tensordict.batch_size
         flat = self.scored(tensordict.reshape(-1))
-        fallback = self.guard.decide(flat.get(nested_key(self.guard.kind, self.guard.tap)))
-        action = self.guard.apply(flat.get(self.observation_key), flat.get(self.action_key), fallback)
+        values = flat.get(nested_key(self.guard.kind, self.guard.tap))
+        action, fallback = self.guard.decide_and_apply(flat.get(self.observation_key), flat.get(self.action_key), values)
         flat.set(self.action_key, action)
         flat.set((GUARD, "fallback"), fallback)
         tensordict.update(flat.reshape(shape) if len(shape) != 1 else flat)
