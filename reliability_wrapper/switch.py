@@ -16,6 +16,7 @@ from typing import Any
 
 import torch
 
+from ._validation import check_number
 from .keys import BOTH, RELIABILITY, RND
 from .monitor import MonitorOutput, ReliabilityMonitor
 
@@ -48,11 +49,12 @@ def by_reliability(key: str = BOTH, ties: float = 0.0, generator: torch.Generato
     :raises ValueError: for a ``ties`` outside ``[0, 1]``.
     :raises TypeError: for a ``generator`` that is not a ``torch.Generator``.
     """
-    if isinstance(ties, bool) or not isinstance(ties, (int, float)) or not 0.0 <= float(ties) <= 1.0:
-        raise ValueError(f"ties must be a number in [0, 1], got {ties!r}")
+    try:
+        margin = check_number("ties", ties, high=1.0)
+    except ValueError:
+        raise ValueError(f"ties must be a number in [0, 1], got {ties!r}") from None
     if generator is not None and not isinstance(generator, torch.Generator):
         raise TypeError(f"generator must be a torch.Generator, got {type(generator).__name__}")
-    margin = float(ties)
     draws = generator if generator is not None else torch.Generator().manual_seed(0)
 
     def criterion(outputs: Sequence[MonitorOutput]) -> torch.Tensor:
