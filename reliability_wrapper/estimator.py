@@ -301,5 +301,6 @@ class ReliabilityEstimator(PairEstimator):
 
     def extra_repr(self) -> str:
         c = self.config
-        return f"in_features={c['in_features']}, lam={c['lam']}, p={c['p']}, updates={int(self.updates_)}"
+        updates = "?" if self.updates_.is_meta else int(self.updates_)  # a module moved to the meta device holds no values
+        return f"in_features={c['in_features']}, lam={c['lam']}, p={c['p']}, updates={updates}"
 

@@ -336,7 +336,10 @@ class ReliabilityGuard:
         """The fallback's actions for ``obs`` rows, as a tensor shaped and typed like ``like`` 's rows."""
         if callable(self.fallback):
             out = self.fallback(obs)
-            a = torch.as_tensor(np.asarray(out) if not isinstance(out, torch.Tensor) else out)
+            try:
+                a = torch.as_tensor(np.asarray(out) if not isinstance(out, torch.Tensor) else out)
+            except (TypeError, ValueError, RuntimeError) as exc:
+                raise TypeError(f"fallback returned {out!r} ({type(out).__name__}), not actions ({exc})") from exc
         else:
             a = torch.as_tensor(self.fallback).expand(obs.shape[0], *like.shape[1:])
         a = a.to(device=like.device, dtype=like.dtype)

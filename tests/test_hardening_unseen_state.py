@@ -230,3 +230,26 @@ def test_policy_modules_keep_their_hooks_count_after_every_refusal():
         with pytest.raises(ValueError):
             mon.score(bad)
     assert sum(len(m._forward_hooks) + len(m._forward_pre_hooks) for m in pol.modules()) == hooks
+
+
+def test_a_fallback_returning_no_actions_is_named_and_changes_nothing():
+    mon = trained()
+    g = ReliabilityGuard(mon, lambda obs: "left", 1.0, hand_over_after=2)
+    before = _guard_state(g)
+    with pytest.raises(TypeError, match="fallback returned 'left' \\(str\\), not actions"):
+        g(X[:4])
+    _assert_guard_same(before, _guard_state(g))
+
+
+def test_guarded_env_refuses_an_env_of_other_observations():
+    gym = pytest.importorskip("gymnasium")
+    from reliability_wrapper.integrations.gymnasium import GuardedEnv
+
+    with pytest.raises(ValueError, match=r"the env's observations have shape \(4,\), the guarded policy takes \(3,\)"):
+        GuardedEnv(gym.make("CartPole-v1"), ReliabilityGuard(trained(), 0, 0.1))
+
+
+def test_a_monitor_moved_to_the_meta_device_still_prints():
+    mon = trained()
+    mon.to("meta")
+    assert "updates=?" in repr(mon)

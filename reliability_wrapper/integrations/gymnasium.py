@@ -57,6 +57,9 @@ class GuardedEnv(gym.Wrapper):
             raise TypeError(f"guard must be a ReliabilityGuard, got {type(guard).__name__}")
         if isinstance(env, gym.vector.VectorEnv):
             raise TypeError("GuardedEnv wraps a single env; for batches call the guard on the batch itself")
+        shape = getattr(env.observation_space, "shape", None)
+        if shape is not None and tuple(shape) != tuple(guard.monitor.obs_shape):
+            raise ValueError(f"the env's observations have shape {tuple(shape)}, the guarded policy takes {tuple(guard.monitor.obs_shape)}")
         super().__init__(env)
         self.guard = guard
         self.apply_fallback = bool(apply_fallback)
