@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
 from collections.abc import Callable
 from typing import Any, TypeVar
@@ -12,15 +13,43 @@ from torch import nn
 F = TypeVar("F", bound=Callable[..., Any])
 
 
+def no_autocast() -> contextlib.AbstractContextManager[Any]:
+    """A context outside every active ``torch.autocast`` region (a no-op when none is active)."""
+    devices = [d for d in ("cpu", "cuda") if torch.is_autocast_enabled(d)]
+    if not devices:
+        return contextlib.nullcontext()
+    stack = contextlib.ExitStack()
+    for d in devices:
+        stack.enter_context(torch.autocast(d, enabled=False))
+    return stack
+
+
+def full_precision(fn: F) -> F:
+    """Run ``fn`` (an estimator's scoring) outside any ``torch.autocast`` region.
+
+    Under autocast the estimators' matrix products would run in bfloat16 or float16: the
+    scores would come back in that dtype and off by about 1e-3, and training would follow
+    other gradients. The policy itself still runs as its caller runs it.
+    """
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        with no_autocast():
+            return fn(*args, **kwargs)
+
+    return wrapper  # type: ignore[return-value]
+
+
 def training(fn: F) -> F:
-    """Run ``fn`` with gradients on, also when called under ``torch.no_grad()`` or ``torch.inference_mode()``.
+    """Run ``fn`` with gradients on, also when called under ``torch.no_grad()`` or ``torch.inference_mode()``,
+    and outside ``torch.autocast`` (:func:`full_precision`): an update trains as it would anywhere.
 
     ``torch.enable_grad()`` alone does not leave inference mode, where no tensor records a graph.
     """
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
-        with torch.inference_mode(False), torch.enable_grad():
+        with torch.inference_mode(False), torch.enable_grad(), no_autocast():
             return fn(*args, **kwargs)
 
     return wrapper  # type: ignore[return-value]

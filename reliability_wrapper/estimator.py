@@ -15,7 +15,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from ._eval import training
+from ._eval import full_precision, training
 from ._pair import PairEstimator, check_config
 from ._validation import check_flag
 from .networks import DEFAULT_HIDDEN, DEFAULT_OUT, mlp, resolve_seed, seeded
@@ -227,6 +227,7 @@ class ReliabilityEstimator(PairEstimator):
         return self.score(x)
 
     @torch.no_grad()
+    @full_precision
     def reliability(self, x: Any) -> torch.Tensor:
         """Reliability per row, in ``[0, 1]``, higher = more trustworthy.
 

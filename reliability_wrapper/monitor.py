@@ -19,7 +19,7 @@ from .estimator import ReliabilityEstimator
 from .keys import BOTH, INPUT, RELIABILITY, RND, flat_key, term_key
 from ._pair import restoring, train_step
 from ._keep import AtomicLoad
-from ._eval import EvalMode, ModuleList, training
+from ._eval import EvalMode, ModuleList, full_precision, training
 from .fused import PackedEstimators, all_finite
 from .rnd import RNDEstimator
 from .samplers import as_sampler, draw, observe, restored_on_error
@@ -247,6 +247,7 @@ class ReliabilityMonitor(AtomicLoad):
         with torch.no_grad():
             return self._score_features(features)
 
+    @full_precision
     def _score_features(self, features: Mapping[str, torch.Tensor]) -> MonitorOutput:
         gate = INPUT if self.input_factor and INPUT in self.reliability else None
         if self.fused and all(f.shape[0] > 0 for f in features.values()):  # empty batches: unfused path
@@ -332,6 +333,7 @@ class ReliabilityMonitor(AtomicLoad):
                 out.append((est, kind, tap, terms))
         return out
 
+    @full_precision
     def loss(self, obs: torch.Tensor, irrelevant: torch.Tensor | None = None) -> dict[tuple[str, str, str], torch.Tensor]:
         """Every estimator's loss terms on one batch, differentiable in the estimators only.
 

@@ -12,7 +12,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from ._eval import training
+from ._eval import full_precision, training
 from ._pair import PairEstimator, check_config
 from .networks import DEFAULT_HIDDEN, DEFAULT_OUT, mlp, resolve_seed, seeded
 
@@ -87,6 +87,7 @@ class RNDEstimator(PairEstimator):
         return rnd_error(self.target(x), self.predictor(x))
 
     @torch.no_grad()
+    @full_precision
     def uncertainty(self, x: Any) -> torch.Tensor:
         """Uncertainty per row, higher = less known; finite (saturates at float max on overflow).
 

@@ -261,3 +261,23 @@ def test_adam_state_follows_a_dtype_change_of_a_trained_monitor(convert, fused):
     logs = mon.update(X)  # before the fix: "the optimiser step failed (expected scalar type ...)"
     assert all(np.isfinite(v) for v in logs.values())
     assert int(mon.reliability["input"].updates_) == 4
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_updates_under_autocast_train_as_outside_it_and_scores_stay_float32(fused):
+    a, b = trained(fused=fused), trained(fused=fused)
+    assert_same(state(a), state(b))
+    for i in range(3):
+        x = X + 0.1 * i
+        logs_a = a.update(x)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            logs_b = b.update(x)  # before: bfloat16 matrix products, other gradients, other weights
+        assert logs_a == logs_b
+    assert_same(state(a), state(b))
+    est, rnd = a.reliability["input"], a.rnd["input"]
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        scored = a.score(X)
+        rel, unc = est.reliability(X), rnd.uncertainty(X)
+    assert all(v.dtype == torch.float32 for v in (*scored.reliability.values(), *scored.rnd.values()))
+    assert torch.equal(rel, est.reliability(X)) and torch.equal(unc, rnd.uncertainty(X))
+    assert torch.equal(scored.reliability["input"], a.score(X).reliability["input"])  # the input tap reads the raw batch
