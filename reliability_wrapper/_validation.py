@@ -101,6 +101,29 @@ def as_batch(
     return x
 
 
+def cast_finite(x: torch.Tensor, dtype: torch.dtype, name: str) -> torch.Tensor:
+    """Finite ``x`` cast to ``dtype``; values beyond its range are named, not silently made inf.
+
+    :param x: a batch already checked finite.
+    :param dtype: the dtype to cast to (e.g. the policy's).
+    :param name: what to call ``x`` in the message.
+    :raises ReliabilityInputError: if the cast would make some value inf.
+    """
+    if x.dtype == dtype:
+        return x
+    out = x.to(dtype)
+    if x.is_floating_point() and torch.finfo(x.dtype).max > torch.finfo(dtype).max and not (
+        out.numel() == 0 or math.isfinite(float(out.detach().sum())) or bool(torch.isfinite(out).all())
+    ):
+        rows = out.reshape(out.shape[0], -1) if out.dim() > 1 else out.reshape(1, -1)
+        bad = int((~torch.isfinite(rows).all(1)).sum())
+        raise ReliabilityInputError(
+            f"{name}: {bad} of {len(rows)} rows hold values beyond {dtype}'s range (largest {torch.finfo(dtype).max:.3g}), "
+            f"which the cast from {x.dtype} makes inf; scale the observations (e.g. VecNormalize)"
+        )
+    return out
+
+
 class ReliabilityUpdateError(ReliabilityInputError):
     """A training batch that would leave an estimator's weights non-finite; nothing was changed."""
 

@@ -14,7 +14,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from ._validation import MAX_SEED, ReliabilityInputError, check_flag, check_int
+from ._validation import MAX_SEED, ReliabilityInputError, cast_finite, check_flag, check_int
 from .estimator import ReliabilityEstimator
 from .keys import BOTH, INPUT, RELIABILITY, RND, flat_key, term_key
 from ._pair import restoring, train_step
@@ -197,27 +197,13 @@ class ReliabilityMonitor(AtomicLoad):
             raise ReliabilityInputError(f"{name}: {bad} of {len(rows)} rows contain NaN or inf; scores are undefined there")
         return obs
 
-    def _cast(self, obs: torch.Tensor, dtype: torch.dtype, name: str) -> torch.Tensor:
-        """``obs`` (checked finite) cast to ``dtype``; values beyond its range are named, not made inf."""
-        if obs.dtype == dtype:
-            return obs
-        out = obs.to(dtype)
-        if obs.is_floating_point() and torch.finfo(obs.dtype).max > torch.finfo(dtype).max and not all_finite(out):
-            rows = out.reshape(out.shape[0], -1) if out.dim() > 1 else out.reshape(1, -1)
-            bad = int((~torch.isfinite(rows).all(1)).sum())
-            raise ReliabilityInputError(
-                f"{name}: {bad} of {len(rows)} rows hold values beyond {dtype}'s range (largest {torch.finfo(dtype).max:.3g}), "
-                f"which the cast from {obs.dtype} makes inf; scale the observations (e.g. VecNormalize)"
-            )
-        return out
-
     def _to_policy(self, obs: torch.Tensor) -> torch.Tensor:
         """``obs`` on the policy's device, floating values cast to its floating dtype."""
         p = self._first_param  # the Parameter object stays when the policy moves; its device follows
         if p is None or not isinstance(obs, torch.Tensor):
             return obs
         dtype = p.dtype if obs.is_floating_point() and p.is_floating_point() else obs.dtype
-        return obs if obs.device == p.device and obs.dtype == dtype else self._cast(obs.to(device=p.device), dtype, "observations")
+        return obs if obs.device == p.device and obs.dtype == dtype else cast_finite(obs.to(device=p.device), dtype, "observations")
 
     def _run(self, obs: Any, checked: bool = False) -> tuple[Any, dict[str, torch.Tensor]]:
         if not checked and isinstance(obs, torch.Tensor) and obs.is_floating_point() and not all_finite(obs):
@@ -311,7 +297,7 @@ class ReliabilityMonitor(AtomicLoad):
         if irrelevant is None:
             irrelevant = self._draw(obs.shape[0], self.generator)
         n = obs.shape[0]
-        both = torch.cat([obs, self._cast(irrelevant.to(device=obs.device), obs.dtype, "irrelevant")])
+        both = torch.cat([obs, cast_finite(irrelevant.to(device=obs.device), obs.dtype, "irrelevant")])
         feats = self._features(both)  # both halves checked (and the casts) already
         for tap, est in self.reliability.items():
             with _naming(flat_key(RELIABILITY, tap)):
