@@ -21,6 +21,8 @@ from reliability_wrapper import (
 )
 from reliability_wrapper.exploration import ExplorationBonus
 
+from test_hardening_training import snapshot
+
 torch.set_num_threads(1)
 G = torch.Generator().manual_seed(0)
 X = torch.randn(32, 3, generator=G) * 0.5
@@ -46,11 +48,7 @@ def trained(**kwargs) -> ReliabilityMonitor:
 
 def state(module: nn.Module) -> dict[str, torch.Tensor]:
     """Every tensor an update or a load could touch: state_dict, Adam state, generator."""
-    out = {f"state.{k}": v.detach().clone() for k, v in module.state_dict().items()}
-    for name, est in module.named_modules():
-        if isinstance(est, (ReliabilityEstimator, RNDEstimator)):
-            for i, st in est.optimizer.state_dict()["state"].items():
-                out.update({f"optim.{name}.{i}.{k}": torch.as_tensor(v).clone() for k, v in st.items()})
+    out = snapshot(module)
     if isinstance(getattr(module, "generator", None), torch.Generator):
         out["generator"] = module.generator.get_state()
     return out

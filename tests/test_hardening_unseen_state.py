@@ -11,11 +11,14 @@ import torch
 from torch import nn
 
 from reliability_wrapper import (
+    BoxSampler,
     ReliabilityEstimator,
     ReliabilityGuard,
+    ReliabilityMonitor,
     ReliabilitySwitch,
     RNDEstimator,
     calibrate,
+    input_of,
     load_checkpoint,
     save_checkpoint,
 )
@@ -209,8 +212,6 @@ def test_switch_takes_one_unbatched_observation_as_a_batch_of_one():
 
 def test_switch_refuses_members_of_other_observation_shapes_up_front():
     other = nn.Sequential(nn.Linear(4, 16), nn.ReLU(), nn.Linear(16, 2))
-    from reliability_wrapper import BoxSampler, ReliabilityMonitor, input_of
-
     wide = ReliabilityMonitor(other, BoxSampler([-1.0] * 4, [1.0] * 4), {"input": input_of(other), "features": other[1]})
     with pytest.raises(ValueError, match=r"observations of different shapes \[\(3,\), \(4,\)\]"):
         ReliabilitySwitch([trained(), wide])
