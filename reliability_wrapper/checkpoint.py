@@ -290,6 +290,7 @@ def load_checkpoint(
     return _guarded(Path(path), lambda p: _load(p, into, bind, verify_reference))
 
 
+@torch.inference_mode(False)  # tensors made inside inference mode (optimiser state, a rebuilt module) could never be trained
 def _load(path: Path, into: nn.Module | None, bind: Mapping[str, str] | None, verify_reference: bool) -> nn.Module:
     manifest, tensors = _read(path, verify_reference)
     kind, config = manifest["kind"], manifest["config"]

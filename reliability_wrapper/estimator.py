@@ -117,6 +117,7 @@ class ReliabilityEstimator(PairEstimator):
 
     trained_name = "evaluator"
 
+    @torch.inference_mode(False)  # built inside inference mode, its tensors could never be trained
     def __init__(
         self,
         in_features: int,

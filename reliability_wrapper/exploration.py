@@ -44,6 +44,7 @@ class RunningMeanStd(nn.Module):
     :param epsilon: initial pseudo-count.
     """
 
+    @torch.inference_mode(False)  # built inside inference mode, its tensors could never be trained
     def __init__(self, shape: tuple[int, ...] = (), epsilon: float = 1e-4) -> None:
         super().__init__()
         self.register_buffer("mean", torch.zeros(shape, dtype=torch.float64))
@@ -91,6 +92,7 @@ class ExplorationBonus(nn.Module):
     :param seed: seed of the estimator and of the sampler's generator.
     """
 
+    @torch.inference_mode(False)  # built inside inference mode, its tensors could never be trained
     def __init__(
         self,
         in_features: int,

@@ -97,6 +97,7 @@ class ReliabilityMonitor(AtomicLoad):
     True) turns that off.
     """
 
+    @torch.inference_mode(False)  # built inside inference mode, its tensors could never be trained
     def __init__(
         self,
         policy: nn.Module,

@@ -43,6 +43,7 @@ class RNDEstimator(PairEstimator):
 
     trained_name = "predictor"
 
+    @torch.inference_mode(False)  # built inside inference mode, its tensors could never be trained
     def __init__(
         self,
         in_features: int,

@@ -279,3 +279,24 @@ def test_updates_under_autocast_train_as_outside_it_and_scores_stay_float32(fuse
     assert all(v.dtype == torch.float32 for v in (*scored.reliability.values(), *scored.rnd.values()))
     assert torch.equal(rel, est.reliability(X)) and torch.equal(unc, rnd.uncertainty(X))
     assert torch.equal(scored.reliability["input"], a.score(X).reliability["input"])  # the input tap reads the raw batch
+
+
+def test_estimators_built_or_loaded_inside_inference_mode_still_train(tmp_path):
+    from reliability_wrapper import load_checkpoint, save_checkpoint
+
+    source = trained()
+    path = save_checkpoint(source, tmp_path / "m.safetensors")
+    est = ReliabilityEstimator(3, seed=0)
+    est.update(X, X + 3.0)
+    save_checkpoint(est, tmp_path / "e.safetensors")
+    with torch.inference_mode():  # e.g. an evaluation script that loads first and trains later
+        built, rnd, bonus = ReliabilityEstimator(3, seed=0), RNDEstimator(3, seed=0), ExplorationBonus(3, "rnd", seed=0)
+        loaded = load_checkpoint(path, into=monitor())
+        rebuilt = load_checkpoint(tmp_path / "e.safetensors")
+    # before: "Inplace update to inference tensor outside InferenceMode is not allowed", on every later update
+    assert built.update(X, X + 3.0) == ReliabilityEstimator(3, seed=0).update(X, X + 3.0)
+    assert rnd.update(X) == RNDEstimator(3, seed=0).update(X)
+    bonus.bonus(X)
+    bonus.update(X)
+    assert loaded.update(X) == source.update(X)
+    assert rebuilt.update(X, X + 3.0) == est.update(X, X + 3.0)
