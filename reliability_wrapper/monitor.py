@@ -117,6 +117,9 @@ class ReliabilityMonitor(AtomicLoad):
             raise TypeError(f"policy must be an nn.Module, got {type(policy).__name__}")
         if BOTH in (taps or {}):
             raise ValueError(f"{BOTH!r} is reserved for the mean over taps; name the tap otherwise")
+        for name in taps or {}:  # tap names end keys such as "loss/reliability/<tap>" and name submodules
+            if not isinstance(name, str) or not name or "/" in name or "." in name:
+                raise ValueError(f"a tap name must be a non-empty string without '/' or '.', got {name!r}")
         # Neither the policy nor its forward is a submodule, on purpose.
         object.__setattr__(self, "policy", policy)
         object.__setattr__(self, "_forward", forward if forward is not None else policy)

@@ -12,13 +12,14 @@ from __future__ import annotations
 import contextlib
 import copy
 import math
+import numbers
 from collections.abc import Iterator, Sequence
 from typing import Any
 
 import numpy as np
 import torch
 
-from ._validation import ReliabilityInputError, check_number
+from ._validation import ReliabilityInputError, check_int, check_number, check_sizes
 from .types import Sampler, SamplerLike
 
 
@@ -28,6 +29,11 @@ def _as_float_tensor(x: Any, what: str) -> torch.Tensor:
     if not bool(torch.isfinite(t).all()):
         raise ValueError(f"{what} must be finite, got {t.tolist() if t.numel() <= 8 else 'non-finite values'}")
     return t
+
+
+def _shape(shape: Any) -> tuple[int, ...]:
+    """An observation shape: an int (one dimension) or a sequence of positive ints."""
+    return (check_int("shape", shape),) if isinstance(shape, numbers.Integral) else tuple(check_sizes("shape", shape))
 
 
 class BoxSampler:
@@ -41,7 +47,7 @@ class BoxSampler:
 
     def __init__(self, low: Any, high: Any, shape: Sequence[int] | None = None, dtype: torch.dtype = torch.float32) -> None:
         lo, hi = _as_float_tensor(low, "low"), _as_float_tensor(high, "high")
-        shape = tuple(shape) if shape is not None else torch.broadcast_shapes(lo.shape, hi.shape)
+        shape = _shape(shape) if shape is not None else torch.broadcast_shapes(lo.shape, hi.shape)
         self.low = lo.expand(shape).clone()
         self.high = hi.expand(shape).clone()
         if bool((self.high < self.low).any()):
@@ -143,7 +149,7 @@ class ShellSampler:
             raise ValueError(f"need 0 < min_radius <= max_radius < inf, got {min_radius}, {max_radius}")
         if not 0 < momentum <= 1:
             raise ValueError(f"momentum must be in (0, 1], got {momentum}")
-        self.shape = tuple(int(d) for d in shape)
+        self.shape = _shape(shape)
         lo = torch.as_tensor(np.broadcast_to(np.asarray(low, dtype=np.float64), self.shape).copy())
         hi = torch.as_tensor(np.broadcast_to(np.asarray(high, dtype=np.float64), self.shape).copy())
         if bool(torch.isnan(lo).any() | torch.isnan(hi).any()) or bool((hi < lo).any()):

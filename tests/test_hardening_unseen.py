@@ -300,3 +300,18 @@ def test_estimators_built_or_loaded_inside_inference_mode_still_train(tmp_path):
     bonus.update(X)
     assert loaded.update(X) == source.update(X)
     assert rebuilt.update(X, X + 3.0) == est.update(X, X + 3.0)
+
+
+def test_sampler_shapes_take_an_int_and_refuse_what_they_used_to_truncate():
+    assert ShellSampler(np.int64(3))(2, G).shape == BoxSampler(0.0, 1.0, 3)(2, G).shape == (2, 3)
+    for bad in ((3.5,), (0,), "3"):
+        with pytest.raises(ValueError, match="shape"):
+            ShellSampler(bad)
+
+
+@pytest.mark.parametrize("name", ["", 1, "a/b", "a.b"])
+def test_tap_names_that_would_break_keys_are_refused(name):
+    pol = policy()
+    with pytest.raises(ValueError, match="a tap name must be a non-empty string"):
+        ReliabilityMonitor(pol, BoxSampler([-1.0] * 3, [1.0] * 3), {name: pol[1]})
+    assert not any(m._forward_hooks or m._forward_pre_hooks for m in pol.modules())
