@@ -208,7 +208,8 @@ class ExplorationBonus(nn.Module):
         :param obs: ``(batch, *obs_shape)`` observations the agent visited.
         :return: the estimator's terms, ``"loss"`` first.
         """
-        return self.estimator.loss(*self._inputs(obs))
+        with restored_on_error(self.sampler, self.generator):  # a failed call leaves the fitted sampler as it was
+            return self.estimator.loss(*self._inputs(obs))
 
     def update(self, obs: Any) -> dict[str, float]:
         """One optimiser step of the estimator (its own ``update``) on a batch of the agent's observations.

@@ -148,8 +148,9 @@ def test_a_refused_bonus_update_restores_its_fitted_sampler_and_generator():
     sampler = bonus.sampler
     before = (state(bonus), sampler.mean.clone(), sampler.var.clone(), sampler.count, bonus.generator.get_state())
     huge = 3e38 * torch.sign(torch.randn(16, 3, generator=g))  # fits the sampler to 3e38: its draws overflow float32
-    with pytest.raises(ReliabilityInputError, match="sampler .* returned NaN or inf .* fitted to the trained observations"):
-        bonus.update(huge)
+    for call in (bonus.update, bonus.loss):  # the TorchRL loss's forward calls loss()
+        with pytest.raises(ReliabilityInputError, match="sampler .* returned NaN or inf .* fitted to the trained observations"):
+            call(huge)
     assert_same(before[0], state(bonus))
     assert torch.equal(sampler.mean, before[1]) and torch.equal(sampler.var, before[2]) and sampler.count == before[3]
     assert torch.equal(bonus.generator.get_state(), before[4])
