@@ -244,12 +244,13 @@ class ReliabilityMonitor(AtomicLoad):
             scores = self._scorer(features, gate)
             if scores is not None:  # None: untrained (exact 0 needs the unfused path) or not fusable
                 return MonitorOutput(None, *scores)
-        rel = {n: self.reliability[n].reliability(_flatten(features[n])) for n in self.feature_sizes}
+        checked = {n: self.reliability[n]._check(_flatten(features[n]), n) for n in self.feature_sizes}  # errors name the tap
+        rel = {n: self.reliability[n].reliability(checked[n]) for n in self.feature_sizes}
         if gate is not None and self.reliability[gate].far_decay is not None:
             est = self.reliability[gate]
-            factor = est.prepare(est._check(_flatten(features[gate])))[1]
+            factor = est.prepare(checked[gate])[1]
             rel = {n: v if n == gate else v * factor for n, v in rel.items()}
-        unc = {n: self.rnd[n].uncertainty(_flatten(features[n])) for n in self.rnd}
+        unc = {n: self.rnd[n].uncertainty(checked[n]) for n in self.rnd}
         return MonitorOutput(None, _with_both(rel), _with_both(unc))
 
     def score(self, obs: Any) -> MonitorOutput:

@@ -315,3 +315,22 @@ def test_tap_names_that_would_break_keys_are_refused(name):
     with pytest.raises(ValueError, match="a tap name must be a non-empty string"):
         ReliabilityMonitor(pol, BoxSampler([-1.0] * 3, [1.0] * 3), {name: pol[1]})
     assert not any(m._forward_hooks or m._forward_pre_hooks for m in pol.modules())
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_non_finite_features_from_the_policy_name_their_tap(fused):
+    class LogFeatures(nn.Module):  # finite observations, NaN features once `bad` is set (log of negatives)
+        def __init__(self) -> None:
+            super().__init__()
+            self.layer, self.out, self.bad = nn.Linear(3, 4), nn.Identity(), False
+
+        def forward(self, x):
+            h = self.layer(x)
+            return self.out(torch.log(h) if self.bad else h)
+
+    pol = LogFeatures()
+    mon = ReliabilityMonitor(pol, BoxSampler([-3.0] * 3, [3.0] * 3), {"input": input_of(pol), "features": pol.out}, fused=fused)
+    mon.update(X)
+    pol.bad = True
+    with pytest.raises(ReliabilityInputError, match=r"^features: \d+ of 32 rows contain NaN"):  # before, unfused: "input: ..."
+        mon.score(X)
