@@ -15,7 +15,9 @@ from typing import Any
 import torch
 from torch import nn
 
+from ._eval import full_precision, training
 from ._pair import PairEstimator, check_config
+from ._validation import check_flag
 from .networks import DEFAULT_HIDDEN, DEFAULT_OUT, mlp, resolve_seed, seeded
 from .standardizer import RunningStandardizer
 
@@ -115,6 +117,7 @@ class ReliabilityEstimator(PairEstimator):
 
     trained_name = "evaluator"
 
+    @torch.inference_mode(False)  # built inside inference mode, its tensors could never be trained
     def __init__(
         self,
         in_features: int,
@@ -138,6 +141,9 @@ class ReliabilityEstimator(PairEstimator):
         in_features, hidden, out_features = check_config(
             in_features, hidden, out_features, lr, lam=lam, p=p, forget_weight=forget_weight,
             far_decay=far_decay, stats_momentum=stats_momentum,
+        )
+        later_bias, standardize, far_in_loss = (
+            check_flag(n, v) for n, v in (("later_bias", later_bias), ("standardize", standardize), ("far_in_loss", far_in_loss))
         )
         self.seed = resolve_seed(seed)
         custom = network is not None
@@ -222,6 +228,7 @@ class ReliabilityEstimator(PairEstimator):
         return self.score(x)
 
     @torch.no_grad()
+    @full_precision
     def reliability(self, x: Any) -> torch.Tensor:
         """Reliability per row, in ``[0, 1]``, higher = more trustworthy.
 
@@ -265,7 +272,7 @@ class ReliabilityEstimator(PairEstimator):
             "regularizer": reg,
         }
 
-    @torch.enable_grad()  # an update trains, also when called under torch.no_grad()
+    @training  # an update trains, also under torch.no_grad() or torch.inference_mode()
     def update(self, trained: Any, irrelevant: Any) -> dict[str, float]:
         """Fold ``trained`` into the running statistics, then take one Adam step on :meth:`loss`.
 
@@ -296,5 +303,6 @@ class ReliabilityEstimator(PairEstimator):
 
     def extra_repr(self) -> str:
         c = self.config
-        return f"in_features={c['in_features']}, lam={c['lam']}, p={c['p']}, updates={int(self.updates_)}"
+        updates = "?" if self.updates_.is_meta else int(self.updates_)  # a module moved to the meta device holds no values
+        return f"in_features={c['in_features']}, lam={c['lam']}, p={c['p']}, updates={updates}"
 

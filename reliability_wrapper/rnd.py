@@ -12,6 +12,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from ._eval import full_precision, training
 from ._pair import PairEstimator, check_config
 from .networks import DEFAULT_HIDDEN, DEFAULT_OUT, mlp, resolve_seed, seeded
 
@@ -42,6 +43,7 @@ class RNDEstimator(PairEstimator):
 
     trained_name = "predictor"
 
+    @torch.inference_mode(False)  # built inside inference mode, its tensors could never be trained
     def __init__(
         self,
         in_features: int,
@@ -86,6 +88,7 @@ class RNDEstimator(PairEstimator):
         return rnd_error(self.target(x), self.predictor(x))
 
     @torch.no_grad()
+    @full_precision
     def uncertainty(self, x: Any) -> torch.Tensor:
         """Uncertainty per row, higher = less known; finite (saturates at float max on overflow).
 
@@ -106,7 +109,7 @@ class RNDEstimator(PairEstimator):
         """The predictor's distillation loss on trained states: ``{"loss"}``."""
         return {"loss": self(self._check_train(trained, "trained")).mean()}
 
-    @torch.enable_grad()  # an update trains, also when called under torch.no_grad()
+    @training  # an update trains, also under torch.no_grad() or torch.inference_mode()
     def update(self, trained: Any) -> dict[str, float]:
         """Take one Adam step on the predictor; the target never changes.
 

@@ -16,6 +16,7 @@ from typing import Any
 
 import torch
 
+from ._validation import check_number
 from .keys import BOTH, RELIABILITY, RND
 from .monitor import MonitorOutput, ReliabilityMonitor
 
@@ -48,11 +49,12 @@ def by_reliability(key: str = BOTH, ties: float = 0.0, generator: torch.Generato
     :raises ValueError: for a ``ties`` outside ``[0, 1]``.
     :raises TypeError: for a ``generator`` that is not a ``torch.Generator``.
     """
-    if isinstance(ties, bool) or not isinstance(ties, (int, float)) or not 0.0 <= float(ties) <= 1.0:
-        raise ValueError(f"ties must be a number in [0, 1], got {ties!r}")
+    try:
+        margin = check_number("ties", ties, high=1.0)
+    except ValueError:
+        raise ValueError(f"ties must be a number in [0, 1], got {ties!r}") from None
     if generator is not None and not isinstance(generator, torch.Generator):
         raise TypeError(f"generator must be a torch.Generator, got {type(generator).__name__}")
-    margin = float(ties)
     draws = generator if generator is not None else torch.Generator().manual_seed(0)
 
     def criterion(outputs: Sequence[MonitorOutput]) -> torch.Tensor:
@@ -143,6 +145,9 @@ class ReliabilitySwitch:
             raise ValueError("ReliabilitySwitch needs at least one monitored policy")
         if not all(isinstance(m, ReliabilityMonitor) for m in monitors):
             raise TypeError("every policy must be wrapped in a ReliabilityMonitor")
+        shapes = {m.obs_shape for m in monitors}
+        if len(shapes) > 1:
+            raise ValueError(f"the policies take observations of different shapes {sorted(shapes)}; a switch feeds them the same batch")
         if criterion is None:
             single = [m for m in monitors if len(m.feature_sizes) == 1]
             keys = {next(iter(m.feature_sizes)) for m in single}
@@ -159,13 +164,21 @@ class ReliabilitySwitch:
     def __call__(self, obs: Any) -> SwitchOutput:
         """Score ``obs`` with every policy and take each row's action from the chosen one.
 
-        :param obs: ``(batch, ...)`` observations.
+        :param obs: ``(batch, ...)`` observations (one unbatched observation is a batch of one).
         :return: actions, chosen indices, the ``(batch, N)`` values and every policy's scores.
+        :raises ValueError: if ``act`` does not return one action per row.
         """
+        obs = self.monitors[0]._observations(obs)
+        if obs.dim() == len(self.monitors[0].obs_shape):
+            obs = obs.unsqueeze(0)  # as monitor.score does: one observation is a batch of one
         outputs = [m.score(obs) for m in self.monitors]
-        actions = torch.stack([torch.as_tensor(self.act(o.output)) for o in outputs])  # (N, batch, ...)
+        rows = obs.shape[0]
+        acts = [torch.as_tensor(self.act(o.output)) for o in outputs]
+        for i, a in enumerate(acts):
+            if a.dim() == 0 or a.shape[0] != rows or a.shape != acts[0].shape:
+                raise ValueError(f"act gave policy {i} actions of shape {tuple(a.shape)}; expected one per row ({rows}, ...), alike for every policy")
+        actions = torch.stack(acts)  # (N, batch, ...)
         values = self.criterion(outputs)
-        rows = next(iter(outputs[0].reliability.values())).shape[0]
         index = choose(values, (rows, len(self.monitors)))
         at = torch.arange(rows, device=actions.device)
         return SwitchOutput(actions[index.to(actions.device), at], index, values, outputs)
