@@ -282,6 +282,8 @@ def all_finite(x: torch.Tensor) -> bool:
     allocates three temporaries of the input's size, which costs more than the
     estimators themselves on a large batch.
     """
+    if x.requires_grad:  # an input that requires grad: read its values without a graph (and without a warning)
+        x = x.detach()
     return math.isfinite(float(x.sum())) or bool(torch.isfinite(x).all())
 
 

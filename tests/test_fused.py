@@ -275,3 +275,13 @@ def test_packed_loss_sees_every_change_of_a_frozen_network(change: str) -> None:
         f = feats[tap]
         ref = e.loss(f[:64], f[64:]) if kind == "reliability" else e.loss(f[:64])
         torch.testing.assert_close(terms["loss"], ref["loss"], rtol=1e-5, atol=1e-6)
+
+
+def test_all_finite_reads_inputs_that_require_grad_without_a_warning() -> None:
+    import warnings
+
+    x = torch.randn(4, 3, requires_grad=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert all_finite(x)
+        assert not all_finite(x * float("nan"))
