@@ -35,7 +35,7 @@ import torch
 
 from .keys import BOTH, RELIABILITY, RND
 from .monitor import MonitorOutput, ReliabilityMonitor
-from .switch import greedy
+from .switch import actions_of
 
 #: What a guard falls back to: ``fallback(obs_rows) -> actions`` or a fixed action.
 Fallback = Callable[[torch.Tensor], Any] | int | float | torch.Tensor
@@ -183,7 +183,8 @@ class ReliabilityGuard:
         :meth:`calibrate` sets it.
     :param tap: the tap to decide by; default ``"both"`` (or the only tap).
     :param kind: ``"reliability"`` (higher = more trustworthy) or ``"rnd"`` (higher = less known).
-    :param act: maps the policy output to actions; default :func:`~reliability_wrapper.switch.greedy`.
+    :param act: maps the policy output to actions; default the monitor's own ``act`` (set by the
+        SB3 and TorchRL adapters), else :func:`~reliability_wrapper.switch.greedy` (argmax).
     :param hand_over_after: ``k``, consecutive low steps before the fallback takes over.
     :param hand_back_after: ``m``, consecutive high steps before the policy takes back.
     """
@@ -196,7 +197,7 @@ class ReliabilityGuard:
         *,
         tap: str | None = None,
         kind: str = RELIABILITY,
-        act: Callable[[Any], torch.Tensor] = greedy,
+        act: Callable[[Any], torch.Tensor] | None = None,
         hand_over_after: int = 1,
         hand_back_after: int = 1,
     ) -> None:
@@ -215,7 +216,7 @@ class ReliabilityGuard:
         if kind == RND and not len(monitor.rnd):
             raise ValueError("kind='rnd' needs a monitor built with rnd=True")
         self.threshold = None if threshold is None else self._check_threshold(threshold)
-        self.act = act
+        self.act = actions_of(monitor, act)
         self.hand_over_after, self.hand_back_after = hand_over_after, hand_back_after
         self.counts = GuardCounts()
         self._mode: torch.Tensor | None = None  # per env: True = fallback drives

@@ -28,6 +28,14 @@ def greedy(output: Any) -> torch.Tensor:
     return output.argmax(dim=-1)
 
 
+def actions_of(monitor: ReliabilityMonitor, act: Callable[[Any], torch.Tensor] | None) -> Callable[[Any], torch.Tensor]:
+    """How a policy's output becomes actions: ``act`` if given, else ``monitor.act``, else :func:`greedy`."""
+    if act is not None:
+        return act
+    own = getattr(monitor, "act", None)
+    return own if own is not None else greedy
+
+
 def by_reliability(key: str = BOTH, ties: float = 0.0, generator: torch.Generator | None = None) -> Criterion:
     """Choose the policy whose reliability at tap ``key`` is highest (the paper's rule).
 
@@ -129,14 +137,16 @@ class ReliabilitySwitch:
     :param monitors: one monitor per policy (each scores its own policy's taps).
     :param criterion: how to rank policies; default :func:`by_reliability` at ``"both"``
         (or at the only tap when a monitor has one).
-    :param act: maps a policy output to actions; default :func:`greedy` (argmax).
+    :param act: maps a policy output to actions, for every policy; default each monitor's own
+        ``act`` (set by the SB3 and TorchRL adapters: the action the agent's ``predict`` gives),
+        else :func:`greedy` (argmax: Q-values or logits).
     """
 
     def __init__(
         self,
         monitors: Sequence[ReliabilityMonitor],
         criterion: Criterion | None = None,
-        act: Callable[[Any], torch.Tensor] = greedy,
+        act: Callable[[Any], torch.Tensor] | None = None,
     ) -> None:
         monitors = list(monitors)
         if not monitors:
@@ -152,6 +162,7 @@ class ReliabilitySwitch:
         self.monitors = monitors
         self.criterion = criterion
         self.act = act
+        self._acts = [actions_of(m, act) for m in monitors]
 
     def __len__(self) -> int:
         return len(self.monitors)
@@ -163,7 +174,14 @@ class ReliabilitySwitch:
         :return: actions, chosen indices, the ``(batch, N)`` values and every policy's scores.
         """
         outputs = [m.score(obs) for m in self.monitors]
-        actions = torch.stack([torch.as_tensor(self.act(o.output)) for o in outputs])  # (N, batch, ...)
+        proposed = [torch.as_tensor(a(o.output)) for a, o in zip(self._acts, outputs)]
+        if len({(p.shape, p.dtype) for p in proposed}) > 1:
+            raise ValueError(
+                "the policies propose actions of different shapes or dtypes "
+                f"({[(tuple(p.shape), str(p.dtype)) for p in proposed]}); switch only between policies of one action "
+                "space, or pass act= mapping each output to the same actions"
+            )
+        actions = torch.stack(proposed)  # (N, batch, ...)
         values = self.criterion(outputs)
         rows = next(iter(outputs[0].reliability.values())).shape[0]
         index = choose(values, (rows, len(self.monitors)))

@@ -16,7 +16,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from .._validation import ReliabilityUpdateError
 from ..monitor import ReliabilityMonitor
-from ._sb3_rollout import states_tensor
+from ._sb3_rollout import policy_tensor, states_tensor
 
 __all__ = ["ReliabilityCallback"]
 
@@ -112,11 +112,11 @@ class ReliabilityCallback(BaseCallback):
             return None
         rows = self.rng.integers(0, filled, size=self.batch_size)
         envs = self.rng.integers(0, obs.shape[1], size=self.batch_size)
-        batch = obs[rows, envs]
+        batch = obs[rows, envs].reshape(self.batch_size, *self.model.observation_space.shape)  # Discrete: stored as (1,)
         vec_normalize = self.model.get_vec_normalize_env()
         if vec_normalize is not None and isinstance(getattr(self.model, "replay_buffer", None), ReplayBuffer):
             batch = vec_normalize.normalize_obs(batch)
-        return self.model.policy.obs_to_tensor(batch)[0]
+        return policy_tensor(self.model, batch)
 
     def _on_step(self) -> bool:
         if self.num_timesteps < self.learning_starts:

@@ -42,7 +42,9 @@ class GuardedModel:
         :param accept: fraction of them the guard should accept.
         :return: the threshold.
         """
-        return self.guard.calibrate(self.reliable.model.policy.obs_to_tensor(observations)[0], accept)
+        from ._sb3_rollout import policy_tensor
+
+        return self.guard.calibrate(policy_tensor(self.reliable.model, observations), accept)
 
     def predict(
         self,

@@ -24,7 +24,7 @@ import torch
 
 from .._validation import ReliabilityInputError
 
-__all__ = ["collect_policy_states", "states_tensor"]
+__all__ = ["collect_policy_states", "policy_tensor", "states_tensor"]
 
 
 def _vec_env(env: Any) -> Any:
@@ -126,4 +126,22 @@ def states_tensor(model: Any, states: Any) -> torch.Tensor:
     if x.dtype.kind == "f" and not np.isfinite(x).all():
         bad = int((~np.isfinite(x.reshape(len(x), -1)).all(1)).sum())
         raise ReliabilityInputError(f"states: {bad} of {len(x)} rows contain NaN or inf")
-    return model.policy.obs_to_tensor(x)[0]
+    return policy_tensor(model, x)
+
+
+def policy_tensor(model: Any, observation: Any) -> torch.Tensor:
+    """``observation`` as the floating tensor batch a monitor on ``model.policy`` takes.
+
+    SB3's ``obs_to_tensor`` keeps the space's dtype (``uint8`` images from a replay buffer or an
+    env, integer ``Discrete`` / ``MultiDiscrete`` observations); the monitor takes floating
+    batches only, so integer ones are cast to ``float32``. The policy's own ``preprocess_obs``
+    casts them the same way (images divided by 255 after the cast), so its input is unchanged.
+
+    :param model: the SB3 agent.
+    :param observation: one observation or a batch, as ``model.predict`` takes it.
+    :return: the ``(batch, *obs_shape)`` tensor on the policy's device.
+    """
+    x = model.policy.obs_to_tensor(observation)[0]
+    if isinstance(x, torch.Tensor) and not x.is_floating_point():
+        x = x.to(torch.float32)
+    return x

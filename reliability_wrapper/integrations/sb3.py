@@ -41,7 +41,7 @@ except ImportError as exc:  # pragma: no cover - exercised only without SB3
 from .._validation import ReliabilityInputError
 from ._sb3_callback import ReliabilityCallback
 from ._sb3_guard import GuardedModel
-from ._sb3_rollout import collect_policy_states
+from ._sb3_rollout import collect_policy_states, policy_tensor
 from ._sb3_sidecar import load_monitor, monitor_path, monitor_settings, save_monitor, zip_path_of
 from ..monitor import ReliabilityMonitor
 from ..samplers import Sampler, ShellSampler
@@ -50,6 +50,7 @@ from ..taps import TapSpec, as_spec, input_of, output_of
 
 __all__ = [
     "GuardedModel",
+    "IndexSampler",
     "ReliabilityCallback",
     "ReliableModel",
     "collect_policy_states",
@@ -58,6 +59,7 @@ __all__ = [
     "load_monitor",
     "make_monitor",
     "monitor_path",
+    "policy_actions",
     "policy_forward",
     "save_monitor",
 ]
@@ -124,20 +126,90 @@ def policy_forward(model: BaseAlgorithm) -> Callable[[torch.Tensor], torch.Tenso
     return lambda obs: policy._predict(obs, deterministic=True)
 
 
+def policy_actions(model: BaseAlgorithm) -> Callable[[torch.Tensor], torch.Tensor]:
+    """How the monitor's output (:func:`policy_forward`) becomes the action ``model.predict`` returns.
+
+    DQN: the argmax of the Q-values. Others: the deterministic action, mapped into a ``Box``
+    action space as SB3's ``predict`` maps it (unscaled from ``[-1, 1]`` for squashing
+    policies such as SAC and TD3, clipped to the bounds otherwise); discrete actions as they are.
+    The :class:`~reliability_wrapper.ReliabilityGuard` and
+    :class:`~reliability_wrapper.ReliabilitySwitch` act with it (``monitor.act``).
+
+    :param model: the SB3 agent.
+    :return: ``act(output) -> (batch, *action_shape)`` actions.
+    """
+    if isinstance(model, DQN):
+        return lambda q: q.argmax(dim=-1)
+    space, policy = model.action_space, model.policy
+    if not isinstance(space, spaces.Box):
+        return lambda actions: actions
+    low = torch.as_tensor(space.low, dtype=torch.float32)
+    high = torch.as_tensor(space.high, dtype=torch.float32)
+
+    def act(actions: torch.Tensor) -> torch.Tensor:
+        lo, hi = low.to(actions.device, actions.dtype), high.to(actions.device, actions.dtype)
+        actions = actions.reshape(-1, *space.shape)
+        if policy.squash_output:
+            return lo + 0.5 * (actions + 1.0) * (hi - lo)
+        return torch.clamp(actions, lo, hi)
+
+    return act
+
+
+class IndexSampler:
+    """Uniform draws of valid ``Discrete`` / ``MultiDiscrete`` observations, as floats.
+
+    SB3 one-hot encodes such observations, so only the valid indices are observations at
+    all; a continuous sampler would hand the policy negative or fractional "indices".
+
+    :param nvec: the number of values per component (``()``-shaped for ``Discrete``).
+    :param start: the first value per component.
+    """
+
+    def __init__(self, nvec: Any, start: Any = 0) -> None:
+        self.nvec = torch.as_tensor(np.asarray(nvec), dtype=torch.float64)
+        self.start = torch.as_tensor(np.asarray(start), dtype=torch.float64).expand_as(self.nvec)
+
+    def __call__(self, n: int, generator: torch.Generator) -> torch.Tensor:
+        u = torch.rand((n, *self.nvec.shape), generator=generator, dtype=torch.float64)
+        return (self.start + torch.floor(u * self.nvec).clamp_max(self.nvec - 1)).to(torch.float32)
+
+    def __repr__(self) -> str:
+        return f"IndexSampler(nvec={self.nvec.tolist()})"
+
+
+def _check_space(model: BaseAlgorithm) -> None:
+    space = model.observation_space
+    if isinstance(space, (spaces.Dict, spaces.Tuple)):
+        raise TypeError(
+            f"{type(space).__name__} observation spaces are not supported (the monitor scores one observation "
+            "tensor per state); flatten them first, e.g. gymnasium.wrappers.FlattenObservation around the env, "
+            "and train the agent with MlpPolicy"
+        )
+
+
 def default_sampler(model: BaseAlgorithm) -> Sampler:
     """Irrelevant states at every scale around the trained observations (:class:`ShellSampler`).
 
     Works on unbounded Boxes (CartPole, MuJoCo) and on boxes far wider than the data: the
     sampler follows the observations the monitor is trained on; the space's bounds only
-    place its draws before the first update.
+    place its draws before the first update. ``Discrete`` and ``MultiDiscrete`` observations
+    get uniform draws of valid values (:class:`IndexSampler`).
 
-    :raises ValueError: for a space without a shape (``Dict``, say): pass ``sampler=``.
+    :raises TypeError: for a ``Dict`` or ``Tuple`` observation space (flatten it first).
+    :raises ValueError: for another space without a shape: pass ``sampler=``.
     """
+    _check_space(model)
+    space = model.observation_space
+    if isinstance(space, spaces.Discrete):
+        return IndexSampler(int(space.n), int(space.start))  # type: ignore[return-value]
+    if isinstance(space, spaces.MultiDiscrete):
+        return IndexSampler(space.nvec, getattr(space, "start", 0))  # type: ignore[return-value]
     try:
-        return ShellSampler.from_space(model.observation_space)
+        return ShellSampler.from_space(space)
     except (TypeError, ValueError) as exc:
         raise ValueError(
-            f"cannot build a default sampler from {model.observation_space}: {exc}; "
+            f"cannot build a default sampler from {space}: {exc}; "
             "pass sampler=ShellSampler(shape) or another (n, generator) -> observations callable"
         ) from exc
 
@@ -165,11 +237,13 @@ def make_monitor(
     """
     if not isinstance(model, BaseAlgorithm):
         raise TypeError(f"expected a stable-baselines3 agent, got {type(model).__name__}")
+    _check_space(model)
     return ReliabilityMonitor(
         model.policy,
         sampler if sampler is not None else default_sampler(model),
         taps if taps is not None else discover_taps(model),
         forward=policy_forward(model),
+        act=policy_actions(model),
         rnd=rnd,
         estimator_kwargs=estimator_kwargs,
         rnd_kwargs=rnd_kwargs,
@@ -245,7 +319,7 @@ class ReliableModel:
             )
         if isinstance(self.model, DQN) and not deterministic:
             action, state = self.model.predict(observation, state, episode_start, deterministic)
-            scores = self.monitor.score(obs_tensor if obs_tensor is not None else self.model.policy.obs_to_tensor(observation)[0])
+            scores = self.monitor.score(policy_tensor(self.model, observation))
         else:
             with self.monitor.capture() as feats:
                 action, state = self.model.predict(observation, state, episode_start, deterministic)

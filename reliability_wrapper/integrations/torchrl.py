@@ -95,6 +95,8 @@ def make_monitor(
         return policy(TensorDict({observation_key: obs}, batch_size=obs.shape[:1], device=obs.device))
 
     taps = taps if taps is not None else discover_taps(policy)
+    if "action" in getattr(policy, "out_keys", ()):
+        monitor_kwargs.setdefault("act", lambda td: td.get("action"))  # what the guard and switch act with
     if sampler is None:
         sampler = ShellSampler(_observation_shape(policy, monitor_kwargs.get("example")))
     return ReliabilityMonitor(policy, sampler, taps, forward=forward, **monitor_kwargs)
