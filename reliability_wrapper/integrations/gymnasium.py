@@ -44,7 +44,7 @@ __all__ = ["GuardedEnv"]
 GUARD = "guard"
 
 
-class GuardedEnv(gym.Wrapper):
+class GuardedEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Report reliability and the guard's decision in ``info``; optionally act with the fallback.
 
     :param env: a single (not vectorised) gymnasium env whose observations the monitored policy takes.
@@ -57,7 +57,9 @@ class GuardedEnv(gym.Wrapper):
             raise TypeError(f"guard must be a ReliabilityGuard, got {type(guard).__name__}")
         if isinstance(env, gym.vector.VectorEnv):
             raise TypeError("GuardedEnv wraps a single env; for batches call the guard on the batch itself")
-        super().__init__(env)
+        # gym.make(env.spec) can rebuild the wrapper (check_env does); the guard is shared, not copied
+        gym.utils.RecordConstructorArgs.__init__(self, guard=guard, apply_fallback=apply_fallback, _disable_deepcopy=True)
+        gym.Wrapper.__init__(self, env)
         self.guard = guard
         self.apply_fallback = bool(apply_fallback)
         self._obs: torch.Tensor | None = None
