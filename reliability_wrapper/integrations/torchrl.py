@@ -30,7 +30,7 @@ from torch import nn
 
 try:
     from tensordict import TensorDict, TensorDictBase
-    from tensordict.nn import TensorDictModuleBase
+    from tensordict.nn import InteractionType, TensorDictModuleBase, set_interaction_type
     from torchrl.objectives import LossModule
 except ImportError as exc:  # pragma: no cover - exercised only without TorchRL
     raise ImportError(
@@ -79,7 +79,11 @@ def make_monitor(
 ) -> ReliabilityMonitor:
     """A monitor whose forward runs a TorchRL policy on an observation tensor.
 
-    The monitor's ``output`` is the policy's output TensorDict.
+    The monitor's ``output`` is the policy's output TensorDict. Its passes (scoring, training,
+    the guard's and the switch's) run the policy with the deterministic interaction type, so a
+    stochastic actor (``ProbabilisticActor``) or an ``EGreedyModule`` in the policy draws nothing
+    from torch's global random stream there: training the estimators never changes the
+    agent's own draws. :class:`ReliabilityModule` acting in a collector runs the policy as it is.
 
     :param policy: the TorchRL policy module.
     :param sampler: irrelevant-state sampler ``(n, generator) -> observations``; default a
@@ -92,7 +96,8 @@ def make_monitor(
     """
 
     def forward(obs: torch.Tensor) -> TensorDictBase:
-        return policy(TensorDict({observation_key: obs}, batch_size=obs.shape[:1], device=obs.device))
+        with set_interaction_type(InteractionType.DETERMINISTIC):
+            return policy(TensorDict({observation_key: obs}, batch_size=obs.shape[:1], device=obs.device))
 
     taps = taps if taps is not None else discover_taps(policy)
     if "action" in getattr(policy, "out_keys", ()):
