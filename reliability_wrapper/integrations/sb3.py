@@ -42,7 +42,8 @@ from .._validation import ReliabilityInputError
 from ._sb3_callback import ReliabilityCallback
 from ._sb3_guard import GuardedModel
 from ._sb3_rollout import collect_policy_states, policy_tensor
-from ._sb3_sidecar import load_monitor, monitor_path, monitor_settings, save_monitor, zip_path_of
+from ..checkpoint import CheckpointError
+from ._sb3_sidecar import SUFFIX, load_monitor, monitor_path, monitor_settings, save_monitor, zip_path_of
 from ..monitor import ReliabilityMonitor
 from ..samplers import Sampler, ShellSampler
 from ..types import SamplerLike
@@ -363,11 +364,20 @@ class ReliableModel:
         :return: the agent and its monitor, with the saved estimator weights and optimiser state.
         """
         zip_path = zip_path_of(path)
+        if not zip_path.is_file():
+            raise FileNotFoundError(f"{zip_path}: no such file (ReliableModel.save writes <path>.zip and <path>{SUFFIX})")
         model = algo.load(zip_path, env=env, **load_kwargs)
         settings = monitor_settings(zip_path, model.policy)
         monitor = make_monitor(model, sampler, taps=taps(model) if taps is not None else None, **settings)
         try:
             load_monitor(zip_path, monitor)
+        except CheckpointError as exc:
+            monitor.detach()
+            if taps is None and "taps" in str(exc):
+                raise CheckpointError(
+                    f"{exc}; a monitor saved with custom taps loads with taps=lambda model: {{name: module, ...}}"
+                ) from exc
+            raise
         except BaseException:
             monitor.detach()
             raise
