@@ -210,3 +210,20 @@ def test_load_names_the_missing_zip_and_the_custom_taps(tmp_path) -> None:
     custom.save(tmp_path / "custom")
     with pytest.raises(CheckpointError, match="taps=lambda model"):
         ReliableModel.load(tmp_path / "custom", PPO)
+
+
+@pytest.mark.parametrize("name", ["PPO", "A2C"])
+def test_refit_after_learn_uses_the_on_policy_rollout_buffer(name: str) -> None:
+    """After learn() SB3 has flattened the rollout buffer for training; refit used to find it empty,
+    reset every estimator to untrained and take no update."""
+    kw = {"n_steps": 32, "batch_size": 16, "n_epochs": 1} if name == "PPO" else {"n_steps": 8}
+    env = make_vec_env("CartPole-v1", n_envs=2, seed=0)
+    model = ALGOS[name]("MlpPolicy", env, seed=0, device="cpu", policy_kwargs={"net_arch": [8]}, **kw)
+    reliable = ReliableModel(model)
+    callback = reliable.callback(batch_size=16, train_freq=8, refit_updates=12)
+    model.learn(128, callback=callback)
+    assert all(int(e.updates_) == 12 for e in reliable.monitor.reliability.values())  # refit_updates at learn's end
+    assert callback.refit(20) == 20
+    assert all(int(e.updates_) == 20 for e in reliable.monitor.reliability.values())
+    rows = model.rollout_buffer.observations.reshape(-1, 4)  # the final rollout, as the policy saw it
+    assert float(reliable.monitor.score(torch.as_tensor(rows)).reliability["both"].mean()) > 0.0

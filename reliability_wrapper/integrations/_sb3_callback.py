@@ -89,8 +89,8 @@ class ReliabilityCallback(BaseCallback):
             buf = self.model.replay_buffer
         elif isinstance(getattr(self.model, "rollout_buffer", None), RolloutBuffer):
             buf = self.model.rollout_buffer
-            if buf.generator_ready:  # flattened by rollout_buffer.get(); refilled after reset()
-                return buf.observations, 0
+            if buf.generator_ready:  # flattened to (buffer_size * n_envs, ...) by get() for training: every row filled
+                return buf.observations[:, None], len(buf.observations)
         else:
             raise TypeError(f"{type(self.model).__name__} has no ReplayBuffer or RolloutBuffer to learn from")
         if isinstance(buf.observations, dict):
