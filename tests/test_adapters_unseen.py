@@ -227,3 +227,17 @@ def test_refit_after_learn_uses_the_on_policy_rollout_buffer(name: str) -> None:
     assert all(int(e.updates_) == 20 for e in reliable.monitor.reliability.values())
     rows = model.rollout_buffer.observations.reshape(-1, 4)  # the final rollout, as the policy saw it
     assert float(reliable.monitor.score(torch.as_tensor(rows)).reliability["both"].mean()) > 0.0
+
+
+@pytest.mark.parametrize("name", ["DQN", "PPO"])
+def test_one_callback_trains_in_every_learn_call(name: str) -> None:
+    """SB3's default reset_num_timesteps=True restarts the step count; the callback's schedule restarts with it."""
+    kw = {"n_steps": 32, "batch_size": 16, "n_epochs": 1} if name == "PPO" else {"learning_starts": 16, "batch_size": 16}
+    model = ALGOS[name]("MlpPolicy", make_vec_env("CartPole-v1", n_envs=2, seed=0), seed=0, device="cpu", policy_kwargs={"net_arch": [8]}, **kw)
+    callback = ReliableModel(model).callback(batch_size=16, train_freq=8)
+    taken = []
+    for reset in (True, True, False):
+        before = callback.updates
+        model.learn(128, callback=callback, reset_num_timesteps=reset)
+        taken.append(callback.updates - before)
+    assert taken == [16, 16, 16]

@@ -118,6 +118,12 @@ class ReliabilityCallback(BaseCallback):
             batch = vec_normalize.normalize_obs(batch)
         return policy_tensor(self.model, batch)
 
+    def _on_training_start(self) -> None:
+        # The schedule counts from the agent's step count now: a later learn() with SB3's default
+        # reset_num_timesteps=True restarts it at 0, and would otherwise owe no update until it
+        # passed the previous run's count.
+        self._due = max(0, (self.num_timesteps - self.learning_starts) // self.train_freq)
+
     def _on_step(self) -> bool:
         if self.num_timesteps < self.learning_starts:
             return True
