@@ -54,6 +54,26 @@ def term_key(term: str, kind: str, tap: str) -> str:
     return f"{term}/{kind}/{tap}"
 
 
+def batch_scores(logs: dict) -> dict:
+    """The trained batch's mean scores, from one update's training terms (``"<term>/<kind>/<tap>"``).
+
+    ``"reliability/<tap>"`` is ``-improve`` (the batch's mean reliability before the step, without
+    the far-state factor scoring applies) and ``"rnd/<tap>"`` RND's loss (its mean uncertainty on
+    the batch), for every tap in ``logs``. The SB3 callback and the TorchRL loss log them beside the terms.
+
+    :param logs: what :meth:`~reliability_wrapper.ReliabilityMonitor.update` returns.
+    :return: ``{"<kind>/<tap>": value}``.
+    """
+    out = {}
+    for key, value in logs.items():
+        parts = key.split("/")
+        if len(parts) == 3 and parts[:2] == ["improve", RELIABILITY]:
+            out[flat_key(RELIABILITY, parts[2])] = -value
+        elif len(parts) == 3 and parts[:2] == [LOSS, RND]:
+            out[flat_key(RND, parts[2])] = value
+    return out
+
+
 def flatten(nested: dict) -> dict:
     """``{kind: {tap: v}}`` (SB3 ``info``, a TensorDict's nested keys) to ``{"<kind>/<tap>": v}``.
 

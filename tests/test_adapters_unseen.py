@@ -241,3 +241,19 @@ def test_one_callback_trains_in_every_learn_call(name: str) -> None:
         model.learn(128, callback=callback, reset_num_timesteps=reset)
         taken.append(callback.updates - before)
     assert taken == [16, 16, 16]
+
+
+def test_callback_logs_batch_scores_through_the_sb3_logger(tmp_path) -> None:
+    import csv
+
+    from stable_baselines3.common.logger import configure
+
+    model = SAC("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=1, seed=0), seed=0, device="cpu",
+                policy_kwargs={"net_arch": [8]}, learning_starts=16, batch_size=16)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    callback = ReliableModel(model).callback(batch_size=16, train_freq=8)
+    model.learn(220, callback=callback, log_interval=1)  # one episode of 200 steps: one dump
+    row = list(csv.DictReader(open(tmp_path / "progress.csv")))[-1]
+    for tap in ("input", "features"):
+        assert 0.0 <= float(row[f"reliability/{tap}"]) <= 1.0 and float(row[f"rnd/{tap}"]) >= 0.0
+        assert callback.last_logs[f"reliability/{tap}"] == -callback.last_logs[f"improve/reliability/{tap}"]

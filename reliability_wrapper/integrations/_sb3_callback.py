@@ -15,6 +15,7 @@ from stable_baselines3.common.buffers import ReplayBuffer, RolloutBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 
 from .._validation import ReliabilityUpdateError
+from ..keys import batch_scores
 from ..monitor import ReliabilityMonitor
 from ._sb3_rollout import policy_tensor, states_tensor
 
@@ -29,7 +30,8 @@ class ReliabilityCallback(BaseCallback):
     on ``batch_size`` observations drawn, with replacement, from the replay buffer
     (off-policy) or the current rollout buffer (on-policy). Indices come from a dedicated
     ``numpy.random.Generator`` seeded from the monitor's seed, so the agent's learning is
-    unchanged. Logs ``<term>/reliability/<tap>`` and ``loss/rnd/<tap>`` (:mod:`reliability_wrapper.keys`) through SB3's logger.
+    unchanged. Logs ``<term>/reliability/<tap>``, ``loss/rnd/<tap>`` and the batch's mean scores ``reliability/<tap>``,
+    ``rnd/<tap>`` (:func:`reliability_wrapper.keys.batch_scores`) through SB3's logger.
     Observations are taken as the agent sees them (normalised under ``VecNormalize``). An
     update the estimators refuse (:class:`~reliability_wrapper.ReliabilityUpdateError`: the
     batch would make their weights non-finite; they are left exactly as before) is skipped,
@@ -155,6 +157,7 @@ class ReliabilityCallback(BaseCallback):
                 warnings.warn(f"ReliabilityCallback skipped an update (counted in .skipped): {exc}", RuntimeWarning, stacklevel=3)
             return True
         self.updates += 1
+        self.last_logs.update(batch_scores(self.last_logs))  # "reliability/<tap>", "rnd/<tap>" of the batch
         for key, value in self.last_logs.items() if logger is not None else ():
             logger.record_mean(key, value)
         return True

@@ -38,7 +38,7 @@ except ImportError as exc:  # pragma: no cover - exercised only without TorchRL
     ) from exc
 
 from .._validation import ReliabilityInputError
-from ..keys import BOTH, LOSS, RELIABILITY, RND, flat_key, nested_key, term_key
+from ..keys import BOTH, LOSS, RELIABILITY, RND, batch_scores, nested_key
 from ..monitor import ReliabilityMonitor
 from ..samplers import ShellSampler
 from ..types import NestedKey, SamplerLike
@@ -238,11 +238,10 @@ class ReliabilityLoss(LossModule):
         """One optimiser step of every estimator on a replay sample: :meth:`ReliabilityMonitor.update`.
 
         :return: the loss terms as floats, keyed ``"<term>/<kind>/<tap>"``, and
-            ``"reliability/<tap>"``, the batch's mean reliability before the step.
+            ``"reliability/<tap>"``, ``"rnd/<tap>"``: the batch's mean scores (:func:`~reliability_wrapper.keys.batch_scores`).
         """
         logs = self.monitor.update(self._observations(tensordict))
-        for name in self.monitor.reliability:
-            logs[flat_key(RELIABILITY, name)] = -logs[term_key("improve", RELIABILITY, name)]
+        logs.update(batch_scores(logs))
         return logs
 
 
