@@ -347,6 +347,8 @@ class ReliabilityGuard:
         :return: actions, which rows fell back, the deciding scores and the policy's scores.
         """
         x = obs if isinstance(obs, torch.Tensor) else torch.as_tensor(obs)
+        if tuple(x.shape) == tuple(self.monitor.obs_shape):
+            x = x.unsqueeze(0)  # one observation: a batch of one, as the monitor scores it
         out = self.monitor.score(x)
         values = _values(out, self.tap, self.kind)
         fallback = self.decide(values, env_ids)

@@ -198,7 +198,7 @@ class ReliabilityMonitor(nn.Module):
             rows = obs.reshape(-1, *self.obs_shape).flatten(1) if obs.numel() else obs.reshape(0, 1)
             bad = int((~torch.isfinite(rows).all(1)).sum())
             raise ReliabilityInputError(f"{name}: {bad} of {len(rows)} rows contain NaN or inf; scores are undefined there")
-        return obs
+        return obs if batched else obs.unsqueeze(0)  # one observation: a batch of one (SB3 policies need the batch dim)
 
     def _to_policy(self, obs: torch.Tensor) -> torch.Tensor:
         """``obs`` on the policy's device, floating values cast to its floating dtype."""
@@ -258,7 +258,7 @@ class ReliabilityMonitor(nn.Module):
         module's training flag is restored afterwards. An empty batch gives empty scores.
 
         :param obs: a ``(batch, *obs_shape)`` floating batch (numpy accepted; one unbatched
-            observation is scored as a batch of one).
+            observation is scored as a batch of one: the output then has a batch dimension of 1 too).
         :return: the policy output with reliability (and RND uncertainty) per tap and ``"both"``.
         :raises ReliabilityInputError: on a non-floating, wrongly shaped or non-finite batch.
         """

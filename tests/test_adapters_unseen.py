@@ -257,3 +257,19 @@ def test_callback_logs_batch_scores_through_the_sb3_logger(tmp_path) -> None:
     for tap in ("input", "features"):
         assert 0.0 <= float(row[f"reliability/{tap}"]) <= 1.0 and float(row[f"rnd/{tap}"]) >= 0.0
         assert callback.last_logs[f"reliability/{tap}"] == -callback.last_logs[f"improve/reliability/{tap}"]
+
+
+def test_single_observation_through_monitor_guard_and_switch() -> None:
+    """One unbatched observation is scored as a batch of one; SB3 policies need that batch dimension."""
+    env = make_vec_env("CartPole-v1", n_envs=2, seed=0)
+    dqn = _trained("DQN", env, learning_starts=16, batch_size=16, buffer_size=200)
+    ppo = _trained("PPO", env, n_steps=32, batch_size=16, n_epochs=1)
+    one = torch.as_tensor(env.reset()[0])
+    for r in (dqn, ppo):
+        scores = r.monitor.score(one)
+        assert scores.reliability["both"].shape == (1,)
+        expect = r.model.predict(one.numpy(), deterministic=True)[0]
+        assert ReliabilityGuard(r.monitor, 0, threshold=0.0)(one).action.tolist() == [int(expect)]
+        assert ReliabilityGuard(r.monitor, 0, threshold=1.0)(one).action.tolist() == [0]  # the fallback's row
+    out = ReliabilitySwitch([dqn.monitor, ppo.monitor])(one)
+    assert out.index.shape == (1,) and out.values.shape == (1, 2) and out.action.shape == (1,)
