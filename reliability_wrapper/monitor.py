@@ -85,11 +85,7 @@ class ReliabilityMonitor(nn.Module):
     :param rnd_kwargs: keyword arguments of every :class:`RNDEstimator`.
     :param example: an observation batch used once to read the feature sizes; default two sampler draws.
     :param seed: seeds the estimators (``seed + i``) and the sampler's generator.
-    :param act: how the policy's output (what ``forward`` returns) becomes actions, for the
-        :class:`~reliability_wrapper.ReliabilityGuard` and :class:`~reliability_wrapper.ReliabilitySwitch`
-        built on this monitor without an ``act`` of their own; ``None`` (a plain attribute,
-        default) means :func:`~reliability_wrapper.switch.greedy` (argmax: Q-values or logits).
-        The adapters set it for policies whose output is already an action.
+    :param act: ``act(output) -> actions`` for a guard or switch without its own ``act=`` (``None``: argmax).
     :param fused: score and train all estimators as packed block-structured networks
         (:mod:`~reliability_wrapper.fused`: a few large matrix products for every pair and
         one backward pass); the unfused path is the reference implementation. A plain
@@ -125,9 +121,7 @@ class ReliabilityMonitor(nn.Module):
         # Neither the policy nor its forward is a submodule, on purpose.
         object.__setattr__(self, "policy", policy)
         object.__setattr__(self, "_forward", forward if forward is not None else policy)
-        if act is not None and not callable(act):
-            raise TypeError(f"act must be callable (policy output -> actions), got {type(act).__name__}")
-        object.__setattr__(self, "act", act)
+        self.act = act  # a plain attribute; the adapters set it to the agent's own action
         self.sampler = as_sampler(sampler)
         self.seed = int(seed)
         self.generator = torch.Generator().manual_seed(self.seed)
