@@ -85,6 +85,7 @@ class ReliabilityMonitor(AtomicLoad):
     :param rnd_kwargs: keyword arguments of every :class:`RNDEstimator`.
     :param example: an observation batch used once to read the feature sizes; default two sampler draws.
     :param seed: seeds the estimators (``seed + i``) and the sampler's generator.
+    :param act: ``act(output) -> actions`` for a guard or switch without its own ``act=`` (``None``: argmax).
     :param fused: score and train all estimators as packed block-structured networks
         (:mod:`~reliability_wrapper.fused`: a few large matrix products for every pair and
         one backward pass); the unfused path is the reference implementation. A plain
@@ -111,6 +112,7 @@ class ReliabilityMonitor(AtomicLoad):
         example: torch.Tensor | None = None,
         seed: int = 0,
         fused: bool = True,
+        act: Callable[[Any], torch.Tensor] | None = None,
     ) -> None:
         super().__init__()
         if not isinstance(policy, nn.Module):
@@ -123,6 +125,7 @@ class ReliabilityMonitor(AtomicLoad):
         # Neither the policy nor its forward is a submodule, on purpose.
         object.__setattr__(self, "policy", policy)
         object.__setattr__(self, "_forward", forward if forward is not None else policy)
+        self.act = act  # a plain attribute; the adapters set it to the agent's own action
         self.sampler = as_sampler(sampler)
         self.seed = check_int("seed", seed, low=0, high=MAX_SEED - 2**20)  # the estimators take seed + i
         fused, rnd = check_flag("fused", fused), check_flag("rnd", rnd)
@@ -199,7 +202,7 @@ class ReliabilityMonitor(AtomicLoad):
             rows = obs.reshape(-1, *self.obs_shape).flatten(1) if obs.numel() else obs.reshape(0, 1)
             bad = int((~torch.isfinite(rows).all(1)).sum())
             raise ReliabilityInputError(f"{name}: {bad} of {len(rows)} rows contain NaN or inf; scores are undefined there")
-        return obs
+        return obs if batched else obs.unsqueeze(0)  # one observation: a batch of one (SB3 policies need the batch dim)
 
     def _to_policy(self, obs: torch.Tensor) -> torch.Tensor:
         """``obs`` on the policy's device, floating values cast to its floating dtype."""
@@ -261,7 +264,7 @@ class ReliabilityMonitor(AtomicLoad):
         module's training flag is restored afterwards. An empty batch gives empty scores.
 
         :param obs: a ``(batch, *obs_shape)`` floating batch (numpy accepted; one unbatched
-            observation is scored as a batch of one).
+            observation is scored as a batch of one: the output then has a batch dimension of 1 too).
         :return: the policy output with reliability (and RND uncertainty) per tap and ``"both"``.
         :raises ReliabilityInputError: on a non-floating, wrongly shaped or non-finite batch.
         """

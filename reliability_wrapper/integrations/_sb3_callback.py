@@ -16,6 +16,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from .._keep import kept_on_error
 from .._validation import ReliabilityUpdateError, check_int
+from ..keys import batch_scores
 from ..monitor import ReliabilityMonitor
 from ._sb3_rollout import policy_batch, states_tensor
 
@@ -30,7 +31,8 @@ class ReliabilityCallback(BaseCallback):
     on ``batch_size`` observations drawn, with replacement, from the replay buffer
     (off-policy) or the current rollout buffer (on-policy). Indices come from a dedicated
     ``numpy.random.Generator`` seeded from the monitor's seed, so the agent's learning is
-    unchanged. Logs ``<term>/reliability/<tap>`` and ``loss/rnd/<tap>`` (:mod:`reliability_wrapper.keys`) through SB3's logger.
+    unchanged. Logs ``<term>/reliability/<tap>``, ``loss/rnd/<tap>`` and the batch's mean scores ``reliability/<tap>``,
+    ``rnd/<tap>`` (:func:`reliability_wrapper.keys.batch_scores`) through SB3's logger.
     Observations are taken as the agent sees them (normalised under ``VecNormalize``). An
     update the estimators refuse (:class:`~reliability_wrapper.ReliabilityUpdateError`: the
     batch would make their weights non-finite; they are left exactly as before) is skipped,
@@ -88,8 +90,8 @@ class ReliabilityCallback(BaseCallback):
             buf = self.model.replay_buffer
         elif isinstance(getattr(self.model, "rollout_buffer", None), RolloutBuffer):
             buf = self.model.rollout_buffer
-            if buf.generator_ready:  # flattened by rollout_buffer.get(); refilled after reset()
-                return buf.observations, 0
+            if buf.generator_ready:  # flattened to (buffer_size * n_envs, ...) by get() for training: every row filled
+                return buf.observations[:, None], len(buf.observations)
         else:
             raise TypeError(f"{type(self.model).__name__} has no ReplayBuffer or RolloutBuffer to learn from")
         if isinstance(buf.observations, dict):
@@ -111,11 +113,17 @@ class ReliabilityCallback(BaseCallback):
             return None
         rows = self.rng.integers(0, filled, size=self.batch_size)
         envs = self.rng.integers(0, obs.shape[1], size=self.batch_size)
-        batch = obs[rows, envs]
+        batch = obs[rows, envs].reshape(self.batch_size, *self.model.observation_space.shape)  # Discrete: stored as (1,)
         vec_normalize = self.model.get_vec_normalize_env()
         if vec_normalize is not None and isinstance(getattr(self.model, "replay_buffer", None), ReplayBuffer):
             batch = vec_normalize.normalize_obs(batch)
         return policy_batch(self.model, batch)
+
+    def _on_training_start(self) -> None:
+        # The schedule counts from the agent's step count now: a later learn() with SB3's default
+        # reset_num_timesteps=True restarts it at 0, and would otherwise owe no update until it
+        # passed the previous run's count.
+        self._due = max(0, (self.num_timesteps - self.learning_starts) // self.train_freq)
 
     def _on_step(self) -> bool:
         if self.num_timesteps < self.learning_starts:
@@ -148,6 +156,7 @@ class ReliabilityCallback(BaseCallback):
                 warnings.warn(f"ReliabilityCallback skipped an update (counted in .skipped): {exc}", RuntimeWarning, stacklevel=3)
             return True
         self.updates += 1
+        self.last_logs.update(batch_scores(self.last_logs))  # "reliability/<tap>", "rnd/<tap>" of the batch
         for key, value in self.last_logs.items() if logger is not None else ():
             logger.record_mean(key, value)
         return True

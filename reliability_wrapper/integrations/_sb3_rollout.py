@@ -24,7 +24,7 @@ import torch
 
 from .._validation import ReliabilityInputError
 
-__all__ = ["collect_policy_states", "states_tensor"]
+__all__ = ["collect_policy_states", "policy_batch", "states_tensor"]
 
 
 def _vec_env(env: Any) -> Any:

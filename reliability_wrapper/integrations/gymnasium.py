@@ -44,7 +44,7 @@ __all__ = ["GuardedEnv"]
 GUARD = "guard"
 
 
-class GuardedEnv(gym.Wrapper):
+class GuardedEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Report reliability and the guard's decision in ``info``; optionally act with the fallback.
 
     :param env: a single (not vectorised) gymnasium env whose observations the monitored policy takes.
@@ -60,7 +60,9 @@ class GuardedEnv(gym.Wrapper):
         shape = getattr(env.observation_space, "shape", None)
         if shape is not None and tuple(shape) != tuple(guard.monitor.obs_shape):
             raise ValueError(f"the env's observations have shape {tuple(shape)}, the guarded policy takes {tuple(guard.monitor.obs_shape)}")
-        super().__init__(env)
+        # gym.make(env.spec) can rebuild the wrapper (check_env does); the guard is shared, not copied
+        gym.utils.RecordConstructorArgs.__init__(self, guard=guard, apply_fallback=apply_fallback, _disable_deepcopy=True)
+        gym.Wrapper.__init__(self, env)
         self.guard = guard
         self.apply_fallback = bool(apply_fallback)
         self._obs: torch.Tensor | None = None

@@ -30,7 +30,7 @@ from torch import nn
 
 try:
     from tensordict import TensorDict, TensorDictBase
-    from tensordict.nn import TensorDictModuleBase
+    from tensordict.nn import InteractionType, TensorDictModuleBase, set_interaction_type
     from torchrl.objectives import LossModule
 except ImportError as exc:  # pragma: no cover - exercised only without TorchRL
     raise ImportError(
@@ -38,7 +38,7 @@ except ImportError as exc:  # pragma: no cover - exercised only without TorchRL
     ) from exc
 
 from .._validation import ReliabilityInputError
-from ..keys import BOTH, LOSS, RELIABILITY, RND, flat_key, nested_key, term_key
+from ..keys import BOTH, LOSS, RELIABILITY, RND, batch_scores, nested_key
 from ..monitor import ReliabilityMonitor
 from ..samplers import ShellSampler
 from ..types import NestedKey, SamplerLike
@@ -79,7 +79,11 @@ def make_monitor(
 ) -> ReliabilityMonitor:
     """A monitor whose forward runs a TorchRL policy on an observation tensor.
 
-    The monitor's ``output`` is the policy's output TensorDict.
+    The monitor's ``output`` is the policy's output TensorDict. Its passes (scoring, training,
+    the guard's and the switch's) run the policy with the deterministic interaction type, so a
+    stochastic actor (``ProbabilisticActor``) or an ``EGreedyModule`` in the policy draws nothing
+    from torch's global random stream there: training the estimators never changes the
+    agent's own draws. :class:`ReliabilityModule` acting in a collector runs the policy as it is.
 
     :param policy: the TorchRL policy module.
     :param sampler: irrelevant-state sampler ``(n, generator) -> observations``; default a
@@ -92,9 +96,12 @@ def make_monitor(
     """
 
     def forward(obs: torch.Tensor) -> TensorDictBase:
-        return policy(TensorDict({observation_key: obs}, batch_size=obs.shape[:1], device=obs.device))
+        with set_interaction_type(InteractionType.DETERMINISTIC):
+            return policy(TensorDict({observation_key: obs}, batch_size=obs.shape[:1], device=obs.device))
 
     taps = taps if taps is not None else discover_taps(policy)
+    if "action" in getattr(policy, "out_keys", ()):
+        monitor_kwargs.setdefault("act", lambda td: td.get("action"))  # what the guard and switch act with
     if sampler is None:
         sampler = ShellSampler(_observation_shape(policy, monitor_kwargs.get("example")))
     return ReliabilityMonitor(policy, sampler, taps, forward=forward, **monitor_kwargs)
@@ -231,11 +238,10 @@ class ReliabilityLoss(LossModule):
         """One optimiser step of every estimator on a replay sample: :meth:`ReliabilityMonitor.update`.
 
         :return: the loss terms as floats, keyed ``"<term>/<kind>/<tap>"``, and
-            ``"reliability/<tap>"``, the batch's mean reliability before the step.
+            ``"reliability/<tap>"``, ``"rnd/<tap>"``: the batch's mean scores (:func:`~reliability_wrapper.keys.batch_scores`).
         """
         logs = self.monitor.update(self._observations(tensordict))
-        for name in self.monitor.reliability:
-            logs[flat_key(RELIABILITY, name)] = -logs[term_key("improve", RELIABILITY, name)]
+        logs.update(batch_scores(logs))
         return logs
 
 
