@@ -30,7 +30,7 @@ from ._packing import LOG_ZERO, Pair, Stats, groups_of, pack, softsign_
 from ._small_batch import SmallBatch
 from ._validation import as_batch
 from .keys import BOTH, RELIABILITY
-from .standardizer import RunningStandardizer
+from .standardizer import NeighbourStandardizer, RunningStandardizer
 
 _INPLACE = {nn.Softsign: softsign_, nn.ReLU: torch.relu_, nn.Tanh: torch.tanh_}
 
@@ -125,7 +125,7 @@ class Layout:
         gate = gate if gate in factor_taps else None
         # reliability row i takes the factors of its own tap (if any) and of the gate (other taps)
         self.uses = [[f for f in (t if t in factor_taps else None, gate if t != gate else None) if f is not None] for t in self.rel_taps]
-        self.planned = all(type(rel[t].standardizer) is RunningStandardizer for t in factor_taps)
+        self.planned = all(type(rel[t].standardizer) in (RunningStandardizer, NeighbourStandardizer) for t in factor_taps)
         self.factors: list[tuple[int, torch.Tensor, torch.Tensor]] = []  # (group, S^T (F_g, total), decay (F_g, 1))
         self.fallback: dict[str, tuple[int, tuple[int, int], Any, torch.Tensor]] = {}
         columns: list[str] = []
@@ -141,6 +141,14 @@ class Layout:
                 st[j, lo:hi] = std.decay / (stats[t][1].square() * ((hi - lo) * float(std.tail)))
             self.factors.append((gi, st, g.w1.new_tensor([rel[t].standardizer.decay for t in mine]).unsqueeze(1)))
             columns += mine
+        # nearest-row factors (NeighbourStandardizer): (column, group, offsets, std, scale, bank z-scores^T, their squared norms)
+        self.near: list[tuple[int, int, tuple[int, int], Any, torch.Tensor, torch.Tensor, torch.Tensor]] = []
+        for j, t in enumerate(columns):
+            std = rel[t].standardizer
+            if isinstance(std, NeighbourStandardizer) and int(std.filled):
+                zb = std.bank_z().to(self.dtype)
+                gi = next(i for i, g in enumerate(self.groups) if t in g.rel_taps)
+                self.near.append((j, gi, self.groups[gi].offsets[t], std, stats[t][1], zb.t().contiguous(), zb.square().sum(1)))
         self.small: SmallBatch | None | bool = False  # built on first use
         self.mix = None
         if self.planned and columns:
@@ -213,6 +221,12 @@ class Layout:
             for gi, st, decay in self.factors:  # log factor = min(0, decay - (x - mean)^2 @ S), per tap
                 logs.append(torch.addmm(decay, st, xts[gi].square(), alpha=-1.0))
             log = logs[0] if len(logs) == 1 else torch.cat(logs)
+            if self.near:
+                log.clamp_(max=0.0)  # the per-feature log factor is min(0, ...) on its own
+            for j, gi, (lo, hi), std, scale, zbt, zbsq in self.near:  # nearest-row log factors
+                z = xts[gi][lo:hi].t() / scale
+                d2 = torch.addmm(zbsq, z, zbt, alpha=-2.0).add_(z.square().sum(1, keepdim=True)).amin(1).clamp_min_(0.0)
+                log[j].add_(std.near_log(d2.div_(hi - lo)))
             log.nan_to_num_(nan=LOG_ZERO, neginf=LOG_ZERO).clamp_(LOG_ZERO, 0.0)  # an overflowing row is far: 0
             r.mul_(torch.mm(self.mix, log).exp_())
             return

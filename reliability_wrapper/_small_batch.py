@@ -136,6 +136,7 @@ class SmallBatch:
         self.max_rows = MAX_PRODUCT // widest  #: the most rows it takes (single-threaded products)
         self.factors = [(gi, np.ascontiguousarray(st.numpy().T), decay.numpy().reshape(-1).copy()) for gi, st, decay in layout.factors]
         self.mix = None if layout.mix is None else np.ascontiguousarray(layout.mix.numpy().T)  # (F, R)
+        self.near = [(j, gi, lo, hi, std, scale.numpy(), zbt.numpy(), zbsq.numpy()) for j, gi, (lo, hi), std, scale, zbt, zbsq in layout.near]
         self.rel_names = [*layout.rel_taps, BOTH] if len(layout.rel_taps) > 1 else layout.rel_taps
         self.unc_names = [*layout.unc_taps, BOTH] if len(layout.unc_taps) > 1 else layout.unc_taps
 
@@ -185,6 +186,12 @@ class SmallBatch:
         if xcs is not None and self.mix is not None:
             logs = [decay - np.square(xcs[gi]) @ st for gi, st, decay in self.factors]  # log factor per tap
             log = logs[0] if len(logs) == 1 else np.concatenate(logs, 1)
+            if self.near:
+                np.minimum(log, 0.0, out=log)  # the per-feature log factor is min(0, ...) on its own
+            for j, gi, lo, hi, std, scale, zbt, zbsq in self.near:  # nearest-row log factors (NeighbourStandardizer)
+                z = xcs[gi][:, lo:hi] / scale
+                d2 = np.maximum((zbsq - 2.0 * (z @ zbt)).min(1) + np.square(z).sum(1), 0.0) / (hi - lo)
+                log[:, j] -= std.decay * np.maximum(d2 / float(std.near_tail) - 1.0, 0.0)
             if not math.isfinite(log.sum()):
                 log = np.nan_to_num(log, copy=False, nan=LOG_ZERO, neginf=LOG_ZERO)  # an overflowing row is far: 0
             np.maximum(np.minimum(log, 0.0, out=log), LOG_ZERO, out=log)

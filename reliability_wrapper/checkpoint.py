@@ -205,10 +205,21 @@ def _estimator_configs(kind: str, config: dict[str, Any]) -> dict[str, tuple[typ
     raise CheckpointError(f"unknown checkpoint kind {kind!r}")
 
 
+def estimator_kwargs(config: Mapping[str, Any]) -> dict[str, Any]:
+    """Keyword arguments that rebuild the estimator a manifest config describes (less ``in_features``).
+
+    A reliability config written before the nearest-row factor existed (it has ``far_decay``
+    but no ``far_neighbours``) rebuilds with ``far_neighbours=None``, the design it was saved with.
+    """
+    kwargs = {k: v for k, v in config.items() if k not in ("in_features", "custom_network")}
+    if "far_decay" in kwargs and "far_neighbours" not in kwargs:
+        kwargs["far_neighbours"] = None
+    return kwargs
+
+
 def _build(cls: type[nn.Module], config: Mapping[str, Any]) -> nn.Module:
     """An estimator with the default network rebuilt from its manifest config."""
-    kwargs = {k: v for k, v in config.items() if k not in ("in_features", "custom_network")}
-    return cls(config["in_features"], **kwargs)
+    return cls(config["in_features"], **estimator_kwargs(config))
 
 
 def _verify_reference(path: Path, manifest: dict[str, Any], tensors: dict[str, torch.Tensor]) -> None:

@@ -17,7 +17,7 @@ from torch import nn
 
 from ._pair import PairEstimator, check_config
 from .networks import DEFAULT_HIDDEN, DEFAULT_OUT, mlp, resolve_seed, seeded
-from .standardizer import RunningStandardizer
+from .standardizer import NeighbourStandardizer, RunningStandardizer
 
 
 class _AbsOneSidedGrad(torch.autograd.Function):
@@ -109,6 +109,10 @@ class ReliabilityEstimator(PairEstimator):
     :param far_in_loss: train on the factored score too (by default the loss is the paper's,
         on the networks' distance alone, and the factor applies to scoring only).
     :param stats_momentum: update rate of the running statistics once warmed up.
+    :param far_neighbours: also decay the factor with the distance to the nearest of this many
+        recent trained rows (:class:`~reliability_wrapper.standardizer.NeighbourStandardizer`):
+        states inside the trained states' per-feature spread but off their support read 0 too.
+        ``None``: the per-feature factor only.
     :param seed: seed of the default MLP's initialisation; ``None`` draws one from torch's
         global generator. Construction never changes torch's global random stream otherwise.
     """
@@ -132,6 +136,7 @@ class ReliabilityEstimator(PairEstimator):
         far_decay: float | None = 2.0,
         far_in_loss: bool = False,
         stats_momentum: float = 0.01,
+        far_neighbours: int | None = 256,
         seed: int | None = None,
     ) -> None:
         super().__init__()
@@ -149,8 +154,12 @@ class ReliabilityEstimator(PairEstimator):
         self.evaluator = copy.deepcopy(network)
         self.reference.requires_grad_(False)
         needs_stats = standardize or far_decay is not None
+        if far_decay is None:
+            far_neighbours = None  # no far-state factor at all: the nearest-row factor goes with it
         self.standardizer = (
-            RunningStandardizer(in_features, momentum=stats_momentum, decay=far_decay or 1.0) if needs_stats else None
+            None if not needs_stats
+            else RunningStandardizer(in_features, momentum=stats_momentum, decay=far_decay or 1.0) if far_neighbours is None
+            else NeighbourStandardizer(in_features, bank=far_neighbours, momentum=stats_momentum, decay=far_decay)
         )
         self.standardize = bool(standardize)
         self.far_decay = None if far_decay is None else float(far_decay)
@@ -170,6 +179,7 @@ class ReliabilityEstimator(PairEstimator):
             "far_decay": self.far_decay,
             "far_in_loss": self.far_in_loss,
             "stats_momentum": float(stats_momentum),
+            "far_neighbours": None if far_neighbours is None else int(far_neighbours),
             "seed": self.seed,
             "custom_network": type(network).__name__ if custom else None,
         }

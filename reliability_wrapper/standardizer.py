@@ -15,6 +15,8 @@ checkpoints and ``.to()``.
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
 
@@ -118,3 +120,88 @@ class RunningStandardizer(nn.Module):
 
     def extra_repr(self) -> str:
         return f"features={self.mean.numel()}, momentum={self.momentum}, quantile={self.quantile}, decay={self.decay}"
+
+
+class NeighbourStandardizer(RunningStandardizer):
+    """:class:`RunningStandardizer` whose factor also decays with the distance to the nearest trained row.
+
+    The per-feature factor sees only how far each coordinate is from the trained ones: a
+    state inside the trained states' per-feature spread but off their support (the hole of a
+    ring, an impossible pair ``cos a, sin a`` near ``(0, 0)``, a small step off a line in the
+    direction the data never vary) keeps it at 1. This one keeps a bank of ``bank`` recent
+    trained rows and also multiplies by ``exp(-decay * max(0, n / near_tail - 1))``, with ``n``
+    the mean squared z-distance (``mean_k (z_k - b_k)^2``) to the nearest bank row ``b`` and
+    ``near_tail`` the running ``quantile`` of ``n`` of trained batches (measured before they
+    enter the bank). Each update puts ``ceil(bank * rate)`` of its rows into the bank (first
+    in, first out, ``rate`` the statistics' update rate), so the bank weighs past batches
+    as the running statistics do.
+
+    :param features: width of the rows.
+    :param bank: rows kept (> 0).
+    :param kwargs: those of :class:`RunningStandardizer`.
+    """
+
+    def __init__(self, features: int, *, bank: int = 256, **kwargs: float) -> None:
+        super().__init__(features, **kwargs)
+        if not (isinstance(bank, int) and bank > 0):
+            raise ValueError(f"bank must be a positive int, got {bank!r}")
+        self.register_buffer("bank", torch.zeros(bank, features))
+        self.register_buffer("filled", torch.zeros((), dtype=torch.int64))
+        self.register_buffer("pos", torch.zeros((), dtype=torch.int64))
+        self.register_buffer("near_count", torch.zeros((), dtype=torch.int64))
+        self.register_buffer("near_tail", torch.ones(()))
+
+    @torch.no_grad()
+    def reset(self) -> None:
+        super().reset()
+        self.bank.zero_()
+        self.filled.zero_()
+        self.pos.zero_()
+        self.near_count.zero_()
+        self.near_tail.fill_(1.0)
+
+    def bank_z(self) -> torch.Tensor:
+        """The filled bank rows' z-scores, ``(filled, features)``."""
+        return (self.bank[: int(self.filled)] - self.mean) / self.std()
+
+    def nearest(self, z: torch.Tensor, bank_z: torch.Tensor | None = None) -> torch.Tensor:
+        """Mean squared z-distance of each row of ``z`` to its nearest bank row (0 with an empty bank).
+
+        :param z: ``(batch, features)`` z-scores.
+        :param bank_z: :meth:`bank_z`, if already computed.
+        """
+        zb = self.bank_z() if bank_z is None else bank_z
+        if zb.shape[0] == 0:
+            return z.new_zeros(z.shape[0])
+        return torch.cdist(z, zb.to(z.dtype)).amin(1).square_().div_(z.shape[1])
+
+    def near_log(self, nearest: torch.Tensor) -> torch.Tensor:
+        """Logarithm of the nearest-row factor, from :meth:`nearest`: ``-decay * max(0, n / near_tail - 1)``."""
+        return torch.relu(nearest / self.near_tail - 1.0).mul_(-self.decay)
+
+    def factor(self, z: torch.Tensor) -> torch.Tensor:
+        """The per-feature factor (:meth:`RunningStandardizer.factor`) times the nearest-row one."""
+        near = torch.exp(self.near_log(self.nearest(z)))
+        return super().factor(z) * torch.nan_to_num(near, nan=0.0)
+
+    @torch.no_grad()
+    def update(self, x: torch.Tensor) -> None:
+        """Fold a batch of trained rows into the statistics, measure it against the bank, then bank some of it."""
+        super().update(x)
+        x = x.to(self.bank.dtype)
+        if int(self.filled):
+            q = _quantile(self.nearest(self(x)).to(self.near_tail.dtype), self.quantile)
+            q = torch.nan_to_num(q, nan=1.0, posinf=torch.finfo(self.near_tail.dtype).max).clamp_min(1e-12)
+            near_rate = max(1.0 / (int(self.near_count) + 1), self.momentum)
+            self.near_tail.mul_(1.0 - near_rate).add_(near_rate * q)
+            self.near_count += 1
+        size = self.bank.shape[0]
+        rate = max(1.0 / int(self.count), self.momentum)
+        rows = x[: min(len(x), size, math.ceil(size * rate))]
+        at = (int(self.pos) + torch.arange(len(rows), device=x.device)) % size
+        self.bank[at] = rows
+        self.pos.copy_((int(self.pos) + len(rows)) % size)
+        self.filled.clamp_(max=size).add_(len(rows)).clamp_(max=size)
+
+    def extra_repr(self) -> str:
+        return f"{super().extra_repr()}, bank={self.bank.shape[0]}"

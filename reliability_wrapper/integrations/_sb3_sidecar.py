@@ -12,7 +12,7 @@ from typing import Any
 
 from torch import nn
 
-from ..checkpoint import CheckpointError, load_checkpoint, read_manifest, save_checkpoint, state_digest
+from ..checkpoint import CheckpointError, estimator_kwargs, load_checkpoint, read_manifest, save_checkpoint, state_digest
 from ..monitor import ReliabilityMonitor
 
 SUFFIX = ".reliability.safetensors"
@@ -85,5 +85,4 @@ def monitor_settings(model_path: str | os.PathLike[str], policy: nn.Module) -> d
 
 
 def _kwargs(per_tap: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
-    first = dict(next(iter(per_tap.values())))
-    return {k: v for k, v in first.items() if k not in ("in_features", "seed", "custom_network")}
+    return {k: v for k, v in estimator_kwargs(next(iter(per_tap.values()))).items() if k != "seed"}
