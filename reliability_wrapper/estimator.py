@@ -80,8 +80,10 @@ class ReliabilityEstimator(PairEstimator):
     Reliability: ``factor(z) * softsign(mean |Ref(z) - Evalu(z)|)`` (Eq. 14 on z-scored
     inputs ``z = (s - mean) / std``, with running statistics of the trained states),
     **higher = more trustworthy**, in ``[0, 1]``. The far-state factor is 1 where ``z``
-    is as far from 0 as trained states get and decays to 0 beyond, so reliability goes
-    to 0 far from every trained state by construction. The evaluator starts as an exact
+    is as far from 0 as trained states get and decays to 0 beyond, and also decays with the
+    distance to the nearest of ``far_neighbours`` recent trained rows, so reliability goes
+    to 0 far from every trained state by construction, and off their support inside
+    their per-feature range too. The evaluator starts as an exact
     copy of the reference, so reliability is exactly 0.0 for every finite input until
     the first :meth:`update`. Training (Eq. 17 + Eq. 18) raises it on trained states,
     lowers it on generated irrelevant states, and keeps the evaluator near the

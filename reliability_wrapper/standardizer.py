@@ -8,6 +8,9 @@ direction. The far-state factor ``exp(-decay * max(0, m / tail - 1))`` is 1 up t
 ``tail`` (a running high quantile of ``m`` on trained batches) and decays to 0
 beyond it, so a score multiplied by it vanishes far from the trained states by
 construction, whatever the networks learnt there (see ``docs/far_states.md``).
+:class:`NeighbourStandardizer` (the estimators' default) multiplies in a second factor of the
+same form on the distance to the nearest of a bank of recent trained rows, so states inside
+the trained per-feature spread but off the trained support (a ring's hole) read 0 too.
 
 Everything lives in buffers: the statistics travel with ``state_dict()``,
 checkpoints and ``.to()``.

@@ -9,6 +9,7 @@ absorbs that share (``docs/far_states.md``). The benchmarks' knob for the quanti
 
 from __future__ import annotations
 
+import pytest
 import torch
 from torch import nn
 
@@ -25,16 +26,20 @@ def skewed(n: int, gen: torch.Generator, d: int = 6) -> torch.Tensor:
     return torch.cat([3.0 * e, 0.1 * t, 100.0 * u], 1) + 5.0
 
 
-def test_factor_reduces_only_about_one_percent_of_fresh_trained_rows_and_leaves_the_rest_untouched() -> None:
+@pytest.mark.parametrize(("kw", "below_half"), [({"far_neighbours": None}, 0.005), ({}, 0.01)])
+def test_factor_reduces_only_about_one_percent_of_fresh_trained_rows_and_leaves_the_rest_untouched(kw: dict, below_half: float) -> None:
+    # the per-feature factor alone (far_neighbours=None), and with the nearest-row factor (the default):
+    # each lowers the trained rows beyond its own running 0.99-quantile (measured: 1.1% and 1.4-1.5% below 1,
+    # 0.40-0.46% and 0.64-0.72% below 0.5, seeds 0 and 1)
     gen = torch.Generator().manual_seed(0)
-    est = ReliabilityEstimator(6, seed=0)
+    est = ReliabilityEstimator(6, seed=0, **kw)
     box = BoxSampler([-50.0] * 6, [150.0] * 6)
     for _ in range(400):
         est.update(skewed(256, gen), box(256, gen))
     fresh = skewed(20_000, gen)
     f = est.far_factor(fresh)
     assert 0.002 <= (f < 1).float().mean() <= 0.03  # the tail beyond the running 0.99-quantile, not more
-    assert (f < 0.5).float().mean() <= 0.005
+    assert (f < 0.5).float().mean() <= below_half
     with torch.no_grad():
         plain = softsign_distance(est.reference(fresh), est.evaluator(fresh))
     rel = est.reliability(fresh)
