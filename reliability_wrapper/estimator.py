@@ -19,7 +19,7 @@ from ._eval import full_precision, training
 from ._pair import PairEstimator, check_config
 from ._validation import check_flag
 from .networks import DEFAULT_HIDDEN, DEFAULT_OUT, mlp, resolve_seed, seeded
-from .standardizer import RunningStandardizer
+from .standardizer import NeighbourStandardizer, RunningStandardizer
 
 
 class _AbsOneSidedGrad(torch.autograd.Function):
@@ -82,8 +82,10 @@ class ReliabilityEstimator(PairEstimator):
     Reliability: ``factor(z) * softsign(mean |Ref(z) - Evalu(z)|)`` (Eq. 14 on z-scored
     inputs ``z = (s - mean) / std``, with running statistics of the trained states),
     **higher = more trustworthy**, in ``[0, 1]``. The far-state factor is 1 where ``z``
-    is as far from 0 as trained states get and decays to 0 beyond, so reliability goes
-    to 0 far from every trained state by construction. The evaluator starts as an exact
+    is as far from 0 as trained states get and decays to 0 beyond, and also decays with the
+    distance to the nearest of ``far_neighbours`` recent trained rows, so reliability goes
+    to 0 far from every trained state by construction, and off their support inside
+    their per-feature range too. The evaluator starts as an exact
     copy of the reference, so reliability is exactly 0.0 for every finite input until
     the first :meth:`update`. Training (Eq. 17 + Eq. 18) raises it on trained states,
     lowers it on generated irrelevant states, and keeps the evaluator near the
@@ -111,6 +113,10 @@ class ReliabilityEstimator(PairEstimator):
     :param far_in_loss: train on the factored score too (by default the loss is the paper's,
         on the networks' distance alone, and the factor applies to scoring only).
     :param stats_momentum: update rate of the running statistics once warmed up.
+    :param far_neighbours: also decay the factor with the distance to the nearest of this many
+        recent trained rows (:class:`~reliability_wrapper.standardizer.NeighbourStandardizer`):
+        states inside the trained states' per-feature spread but off their support read 0 too.
+        ``None``: the per-feature factor only.
     :param seed: seed of the default MLP's initialisation; ``None`` draws one from torch's
         global generator. Construction never changes torch's global random stream otherwise.
     """
@@ -135,6 +141,7 @@ class ReliabilityEstimator(PairEstimator):
         far_decay: float | None = 2.0,
         far_in_loss: bool = False,
         stats_momentum: float = 0.01,
+        far_neighbours: int | None = 256,
         seed: int | None = None,
     ) -> None:
         super().__init__()
@@ -155,8 +162,12 @@ class ReliabilityEstimator(PairEstimator):
         self.evaluator = copy.deepcopy(network)
         self.reference.requires_grad_(False)
         needs_stats = standardize or far_decay is not None
+        if far_decay is None:
+            far_neighbours = None  # no far-state factor at all: the nearest-row factor goes with it
         self.standardizer = (
-            RunningStandardizer(in_features, momentum=stats_momentum, decay=far_decay or 1.0) if needs_stats else None
+            None if not needs_stats
+            else RunningStandardizer(in_features, momentum=stats_momentum, decay=far_decay or 1.0) if far_neighbours is None
+            else NeighbourStandardizer(in_features, bank=far_neighbours, momentum=stats_momentum, decay=far_decay)
         )
         self.standardize = bool(standardize)
         self.far_decay = None if far_decay is None else float(far_decay)
@@ -176,6 +187,7 @@ class ReliabilityEstimator(PairEstimator):
             "far_decay": self.far_decay,
             "far_in_loss": self.far_in_loss,
             "stats_momentum": float(stats_momentum),
+            "far_neighbours": None if far_neighbours is None else int(far_neighbours),
             "seed": self.seed,
             "custom_network": type(network).__name__ if custom else None,
         }
