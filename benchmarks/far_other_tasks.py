@@ -75,7 +75,7 @@ class Config:
     experiment: str = "far_other_tasks"
     """MLflow experiment name"""
     neighbours: int = 256
-    """far_neighbours of every reliability estimator (the library's default; 0: None, the per-feature factor only)"""
+    """far_neighbours of every reliability estimator (0: None, the per-feature factor only: the library's default)"""
     quick: bool = False
     """tiny budgets (a smoke run of every phase)"""
 

@@ -82,10 +82,10 @@ class ReliabilityEstimator(PairEstimator):
     Reliability: ``factor(z) * softsign(mean |Ref(z) - Evalu(z)|)`` (Eq. 14 on z-scored
     inputs ``z = (s - mean) / std``, with running statistics of the trained states),
     **higher = more trustworthy**, in ``[0, 1]``. The far-state factor is 1 where ``z``
-    is as far from 0 as trained states get and decays to 0 beyond, and also decays with the
-    distance to the nearest of ``far_neighbours`` recent trained rows, so reliability goes
-    to 0 far from every trained state by construction, and off their support inside
-    their per-feature range too. The evaluator starts as an exact
+    is as far from 0 as trained states get and decays to 0 beyond, so reliability goes
+    to 0 far from every trained state by construction; with ``far_neighbours`` it also
+    decays with the distance to the nearest of that many recent trained rows, so states off
+    their support inside their per-feature range read 0 too. The evaluator starts as an exact
     copy of the reference, so reliability is exactly 0.0 for every finite input until
     the first :meth:`update`. Training (Eq. 17 + Eq. 18) raises it on trained states,
     lowers it on generated irrelevant states, and keeps the evaluator near the
@@ -115,8 +115,9 @@ class ReliabilityEstimator(PairEstimator):
     :param stats_momentum: update rate of the running statistics once warmed up.
     :param far_neighbours: also decay the factor with the distance to the nearest of this many
         recent trained rows (:class:`~reliability_wrapper.standardizer.NeighbourStandardizer`):
-        states inside the trained states' per-feature spread but off their support read 0 too.
-        ``None``: the per-feature factor only.
+        states inside the trained states' per-feature spread but off their support read 0 too
+        (``docs/far_states.md``, "Other tasks": 256 rows). ``None`` (the default): the per-feature
+        factor only. Opt-in because it costs: scoring at batch 1024 took about 3x as long.
     :param seed: seed of the default MLP's initialisation; ``None`` draws one from torch's
         global generator. Construction never changes torch's global random stream otherwise.
     """
@@ -141,7 +142,7 @@ class ReliabilityEstimator(PairEstimator):
         far_decay: float | None = 2.0,
         far_in_loss: bool = False,
         stats_momentum: float = 0.01,
-        far_neighbours: int | None = 256,
+        far_neighbours: int | None = None,
         seed: int | None = None,
     ) -> None:
         super().__init__()

@@ -26,9 +26,9 @@ def skewed(n: int, gen: torch.Generator, d: int = 6) -> torch.Tensor:
     return torch.cat([3.0 * e, 0.1 * t, 100.0 * u], 1) + 5.0
 
 
-@pytest.mark.parametrize(("kw", "below_half"), [({"far_neighbours": None}, 0.005), ({}, 0.01)])
+@pytest.mark.parametrize(("kw", "below_half"), [({}, 0.005), ({"far_neighbours": 256}, 0.01)])
 def test_factor_reduces_only_about_one_percent_of_fresh_trained_rows_and_leaves_the_rest_untouched(kw: dict, below_half: float) -> None:
-    # the per-feature factor alone (far_neighbours=None), and with the nearest-row factor (the default):
+    # the per-feature factor alone (the default), and with the nearest-row factor (far_neighbours=256):
     # each lowers the trained rows beyond its own running 0.99-quantile (measured: 1.1% and 1.4-1.5% below 1,
     # 0.40-0.46% and 0.64-0.72% below 0.5, seeds 0 and 1)
     gen = torch.Generator().manual_seed(0)

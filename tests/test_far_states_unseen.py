@@ -24,6 +24,7 @@ from reliability_wrapper.metrics import auroc
 from reliability_wrapper.standardizer import NeighbourStandardizer, RunningStandardizer
 
 TAPS = ("input", "features", "both")
+NEAR = {"far_neighbours": 256}  # the nearest-row factor (opt-in: the default is the per-feature factor alone)
 
 
 def plane(d: int, seed: int) -> torch.Tensor:
@@ -62,7 +63,7 @@ def trained_monitor(states, d: int, seed: int, updates: int = 300, batch: int = 
     hidden = nn.Sequential(nn.Linear(d, 32), nn.Tanh(), nn.Linear(32, 32), nn.Tanh())
     policy = nn.Sequential(hidden, nn.Linear(32, 2))
     opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
-    mon = ReliabilityMonitor(policy, ShellSampler((d,)), {"input": input_of(policy), "features": hidden}, seed=seed)
+    mon = ReliabilityMonitor(policy, ShellSampler((d,)), {"input": input_of(policy), "features": hidden}, seed=seed, estimator_kwargs=NEAR)
     gen = torch.Generator().manual_seed(seed)
     for _ in range(updates):
         x = states(batch, gen)
@@ -182,8 +183,9 @@ def test_neighbour_bank_fills_as_the_running_statistics_weigh_batches() -> None:
 
 
 def test_untrained_is_exactly_zero_and_the_bank_round_trips_a_checkpoint(tmp_path) -> None:
-    est = ReliabilityEstimator(4, seed=0)
+    est = ReliabilityEstimator(4, seed=0, **NEAR)
     assert isinstance(est.standardizer, NeighbourStandardizer) and est.config["far_neighbours"] == 256
+    assert ReliabilityEstimator(4, seed=0).config["far_neighbours"] is None  # opt-in: the default is the per-feature factor
     gen = torch.Generator().manual_seed(0)
     assert float(est.reliability(torch.randn(100, 4, generator=gen) * 1e3).abs().max()) == 0.0
     for _ in range(20):
