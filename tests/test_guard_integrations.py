@@ -134,3 +134,47 @@ def test_torchrl_guard_module_writes_nested_keys() -> None:
     assert batched["guard", "fallback"].shape == (2, 4)
     with pytest.raises(ValueError, match="needs a ReliabilityModule that writes RND"):
         ReliabilityGuardModule(ReliabilityModule(actor, monitor=scored.monitor, rnd=False), stop, kind="rnd")
+
+
+def test_torchrl_guard_module_resets_hysteresis_where_an_episode_starts() -> None:
+    """``is_init`` (torchrl's ``InitTracker``) starts a row from its own score, as ``reset`` does."""
+    pytest.importorskip("torchrl")
+    from tensordict import TensorDict
+    from torchrl.envs import GymEnv, InitTracker, TransformedEnv
+    from torchrl.modules import MLP, QValueActor
+
+    from reliability_wrapper.integrations.torchrl import ReliabilityGuardModule, ReliabilityModule, make_monitor
+
+    env = TransformedEnv(GymEnv(pm.ENV_ID), InitTracker())
+    torch.manual_seed(0)
+    actor = QValueActor(MLP(in_features=pm.OBS_DIM, out_features=pm.N_ACTIONS, num_cells=[16]), in_keys=["observation"],
+                        spec=env.action_spec)
+    monitor = make_monitor(actor, pm.ConsistentStateSampler(), estimator_kwargs=SMALL, rnd=False, seed=0)
+    scored = ReliabilityModule(actor, monitor=monitor, tap="input", rnd=False)
+    for i in range(150):
+        monitor.update(_near(256, i))
+    stop = torch.zeros(pm.N_ACTIONS, dtype=torch.long)
+    stop[0] = 1
+    guard = ReliabilityGuardModule(scored, fallback=stop, hand_back_after=3)
+    guard.calibrate(_near(2000, 999), accept=0.9)
+
+    def step(obs: torch.Tensor, init: list[bool]) -> list[bool]:
+        td = TensorDict({"observation": obs, "is_init": torch.tensor(init)[:, None]}, batch_size=[len(init)])
+        return guard(td)["guard", "fallback"].tolist()
+
+    far, near = _far(2), _near(2, 5)
+    assert step(far, [True, True]) == [True, True]  # fresh: decided at once
+    assert step(near, [False, False]) == [True, True]  # one high step of the three needed
+    assert step(near, [True, False]) == [False, True]  # env 0 restarted: its own score decides
+    # a real env's reset marks is_init, so a new episode never inherits the last one's fallback
+    guard.guard.reset()
+    assert step(far[:1], [False]) == [True]
+    td = env.reset()
+    td.set("observation", _near(1, 7)[0])
+    assert bool(td["is_init"].all()) and not bool(guard(td)["guard", "fallback"])
+    renamed = ReliabilityGuardModule(scored, fallback=stop, hand_back_after=3, is_init_key="first")
+    renamed.guard.threshold = guard.guard.threshold
+    for init in (True, False):
+        out = renamed(TensorDict({"observation": far[:1], "first": torch.tensor([[init]])}, batch_size=[1]))
+    out = renamed(TensorDict({"observation": near[:1], "first": torch.tensor([[True]])}, batch_size=[1]))
+    assert out["guard", "fallback"].tolist() == [False]

@@ -326,6 +326,9 @@ class ReliabilityGuardModule(TensorDictModuleBase):
     :param kind: ``"reliability"`` (higher = more trustworthy) or ``"rnd"`` (higher = less known).
     :param action_key: where the policy writes its action.
     :param observation_key: what the fallback reads.
+    :param is_init_key: where an episode's first step is marked (what torchrl's ``InitTracker``
+        writes); rows marked there start from their own score, as after :meth:`reset`, so hysteresis
+        never carries over from one episode to the next. Absent keys are ignored.
     :param guard_kwargs: ``hand_over_after``, ``hand_back_after`` of the guard.
     """
 
@@ -338,6 +341,7 @@ class ReliabilityGuardModule(TensorDictModuleBase):
         kind: str = RELIABILITY,
         action_key: NestedKey = "action",
         observation_key: NestedKey = "observation",
+        is_init_key: NestedKey = "is_init",
         **guard_kwargs: Any,
     ) -> None:
         from ..guard import ReliabilityGuard
@@ -357,7 +361,7 @@ class ReliabilityGuardModule(TensorDictModuleBase):
             self.fallback_module = module
         self.scored = scored
         self.guard = ReliabilityGuard(scored.monitor, fallback, threshold, tap=scored.tap, kind=kind, **guard_kwargs)
-        self.action_key, self.observation_key = action_key, observation_key
+        self.action_key, self.observation_key, self.is_init_key = action_key, observation_key, is_init_key
         self.in_keys = list(scored.in_keys)
         self.out_keys = [*scored.out_keys, (GUARD, "fallback")]
 
@@ -378,6 +382,11 @@ class ReliabilityGuardModule(TensorDictModuleBase):
         shape = tensordict.batch_size
         flat = self.scored(tensordict.reshape(-1))
         values = flat.get(nested_key(self.guard.kind, self.guard.tap))
+        is_init = flat.get(self.is_init_key, None)
+        if is_init is not None and not self.guard.stateless:
+            started = torch.as_tensor(is_init, dtype=torch.bool).reshape(flat.shape[0], -1).any(1)
+            if bool(started.any()):
+                self.guard.reset(started.nonzero().reshape(-1).cpu())
         action, fallback = self.guard.decide_and_apply(flat.get(self.observation_key), flat.get(self.action_key), values)
         flat.set(self.action_key, action)
         flat.set((GUARD, "fallback"), fallback)
