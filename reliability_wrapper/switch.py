@@ -87,11 +87,28 @@ def by_rnd(key: str = BOTH) -> Criterion:
     return criterion
 
 
+def _q_values(output: Any, i: int) -> torch.Tensor:
+    """The ``(batch, actions)`` Q-values of policy ``i``: a tensor, or a TensorDict's ``"action_value"``."""
+    q = output
+    if not isinstance(q, torch.Tensor) and hasattr(q, "get") and hasattr(q, "batch_size"):
+        q = q.get("action_value", None)  # a TorchRL QValueActor's output
+    if not isinstance(q, torch.Tensor) or q.dim() != 2 or not q.is_floating_point():
+        got = f"a {tuple(q.shape)} {q.dtype} tensor" if isinstance(q, torch.Tensor) else type(output).__name__
+        raise TypeError(
+            f"by_max_q needs Q-networks: policy {i}'s output must be a (batch, actions) float tensor of "
+            f"Q-values (or a TensorDict with 'action_value'), got {got}; use by_reliability for other policies"
+        )
+    return q
+
+
 def by_max_q() -> Criterion:
-    """Choose the policy whose greedy Q-value is highest (a baseline for Q-networks)."""
+    """Choose the policy whose greedy Q-value is highest (a baseline for Q-networks).
+
+    :raises TypeError: where a policy's output is not ``(batch, actions)`` Q-values.
+    """
 
     def criterion(outputs: Sequence[MonitorOutput]) -> torch.Tensor:
-        return torch.stack([o.output.max(dim=-1).values for o in outputs], dim=1)
+        return torch.stack([_q_values(o.output, i).max(dim=-1).values for i, o in enumerate(outputs)], dim=1)
 
     return criterion
 

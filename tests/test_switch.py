@@ -141,3 +141,34 @@ def test_ties_in_a_switch_and_bad_margins(two):
             by_reliability(ties=bad)
     with pytest.raises(TypeError, match="torch.Generator"):
         by_reliability(ties=0.1, generator=5)
+
+
+class _Tuple(nn.Module):
+    """An actor-critic-like policy: its output is (logits, value), not Q-values."""
+
+    def __init__(self):
+        super().__init__()
+        self.body = nn.Linear(2, 8)
+        self.pi, self.v = nn.Linear(8, 3), nn.Linear(8, 1)
+
+    def forward(self, x):
+        h = torch.relu(self.body(x))
+        return self.pi(h), self.v(h)
+
+
+def test_max_q_names_a_policy_without_q_values_and_reads_torchrl_action_values(two):
+    pytest.importorskip("torchrl")
+    from tensordict import TensorDict
+
+    obs = torch.tensor([[2.0, 2.0], [-2.0, -2.0]])
+    policy = _Tuple()
+    odd = ReliabilityMonitor(policy, SAMPLER, {"input": input_of(policy)}, seed=3, act=lambda out: out[0].argmax(-1))
+    with pytest.raises(TypeError, match="by_max_q needs Q-networks: policy 1's output .* got tuple"):
+        ReliabilitySwitch([two[0], odd], criterion=by_max_q())(obs)
+    crit = by_max_q()
+    outs = [two[0].score(obs), two[1].score(obs)]
+    wrapped = [type(o)(**{**o.__dict__, "output": TensorDict({"action_value": o.output}, batch_size=[2])}) for o in outs]
+    assert torch.equal(crit(wrapped), crit(outs))
+    bad = [type(outs[0])(**{**outs[0].__dict__, "output": outs[0].output[:, 0]})]
+    with pytest.raises(TypeError, match=r"policy 0's output .* got a \(2,\) torch.float32 tensor"):
+        crit(bad)
