@@ -178,3 +178,24 @@ def test_torchrl_guard_module_resets_hysteresis_where_an_episode_starts() -> Non
         out = renamed(TensorDict({"observation": far[:1], "first": torch.tensor([[init]])}, batch_size=[1]))
     out = renamed(TensorDict({"observation": near[:1], "first": torch.tensor([[True]])}, batch_size=[1]))
     assert out["guard", "fallback"].tolist() == [False]
+
+
+def test_sb3_guarded_predict_defaults_as_sb3_predict() -> None:
+    """``GuardedModel.predict(obs)`` samples as SB3's ``model.predict(obs)`` does (``deterministic=False``)."""
+    pytest.importorskip("stable_baselines3")
+    from stable_baselines3 import PPO
+
+    from reliability_wrapper.integrations.sb3 import GuardedModel, ReliableModel
+
+    model = PPO("MlpPolicy", pm.make_sb3_vec_env(2, seed=0), policy_kwargs={"net_arch": [16]}, n_steps=16, batch_size=16,
+                seed=0, device="cpu")
+    reliable = ReliableModel(model, pm.ConsistentStateSampler(), estimator_kwargs=SMALL, rnd=False, seed=0)
+    guarded = GuardedModel(reliable, fallback=0, threshold=0.0)  # accepts every row
+    obs = _near(64, 3).numpy()
+    torch.manual_seed(1)
+    sampled = guarded.predict(obs)[0]
+    torch.manual_seed(1)
+    np.testing.assert_array_equal(sampled, model.predict(obs)[0])
+    greedy = guarded.predict(obs, deterministic=True)[0]
+    np.testing.assert_array_equal(greedy, model.predict(obs, deterministic=True)[0])
+    assert not np.array_equal(sampled, greedy)

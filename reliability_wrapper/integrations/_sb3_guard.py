@@ -51,9 +51,12 @@ class GuardedModel:
         observation: np.ndarray,
         state: tuple[np.ndarray, ...] | None = None,
         episode_start: np.ndarray | None = None,
-        deterministic: bool = True,
+        deterministic: bool = False,
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None, dict[str, Any]]:
         """Like :meth:`ReliableModel.predict`, with the fallback's actions where the guard rejects.
+
+        ``deterministic`` defaults to ``False`` as in SB3's ``predict`` (pass ``True`` to deploy the
+        greedy policy); the guard's decision does not depend on it, only the accepted rows' actions.
 
         ``episode_start`` (as SB3 passes it) also resets the guard's hysteresis for those envs.
 
