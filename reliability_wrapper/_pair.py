@@ -29,8 +29,10 @@ from torch import nn
 from ._validation import ReliabilityInputError, ReliabilityUpdateError, as_batch, check_estimator_config
 from ._adam import step_all
 from ._keep import AtomicLoad
+from ._eval import EvalMode
 from ._staleness import generation
-from .networks import first_parameter
+from .networks import ACTIVATIONS, first_parameter
+from .standardizer import NeighbourStandardizer, RunningStandardizer
 
 #: Estimator constructors call this (re-exported name): every hyper-parameter checked up front.
 check_config = check_estimator_config
@@ -285,6 +287,11 @@ def _steps(steps: Sequence[tuple[PairEstimator, Mapping[str, torch.Tensor]]], sn
     return values
 
 
+#: module types whose forward never reads the training flag (the default networks' parts, the standardisers)
+_MODELESS = frozenset({nn.Sequential, nn.Linear, nn.Identity, *ACTIVATIONS.values(), RunningStandardizer, NeighbourStandardizer})
+_NO_MODE = contextlib.nullcontext()
+
+
 class PairEstimator(AtomicLoad):
     """A frozen network and a trained one reading the same input.
 
@@ -310,6 +317,30 @@ class PairEstimator(AtomicLoad):
                 if isinstance(v, torch.Tensor) and (v.device != p.device or (k != "step" and v.dtype != p.dtype)):
                     st[k] = v.to(device=p.device) if k == "step" else v.to(device=p.device, dtype=p.dtype)
         return self
+
+    def _moded(self) -> list[nn.Module]:
+        """The submodules whose forward may read the training flag (Dropout, BatchNorm, a user's module).
+
+        Listed once per :func:`~reliability_wrapper._staleness.generation` (a module assigned
+        anywhere re-lists them): an empty list for the default networks.
+        """
+        gen = generation()
+        cached = self.__dict__.get("_moded_cache")
+        if cached is None or cached[0] != gen:
+            cached = (gen, [m for m in self.modules() if m is not self and type(m) not in _MODELESS])
+            object.__setattr__(self, "_moded_cache", cached)
+        return cached[1]
+
+    def scoring_mode(self) -> contextlib.AbstractContextManager[Any]:
+        """Eval mode for the networks while scoring, each module's flag restored after.
+
+        A user network with Dropout would otherwise draw a different mask in each network
+        (reliability not exactly 0 before training, scores that change from call to call),
+        and BatchNorm would score each row by its batch's statistics and move its running
+        ones; training keeps the modules' own mode.
+        """
+        moded = self._moded()
+        return EvalMode(lambda: moded) if moded else _NO_MODE
 
     @property
     def device(self) -> torch.device:

@@ -28,7 +28,7 @@ from torch import nn
 
 from ._packing import LOG_ZERO, Pair, Stats, groups_of, pack, softsign_
 from ._small_batch import SmallBatch
-from ._validation import as_batch
+from ._validation import as_batch, as_rows
 from .keys import BOTH, RELIABILITY
 from .standardizer import NeighbourStandardizer, RunningStandardizer
 
@@ -162,8 +162,8 @@ class Layout:
         out = {}
         for t in self.taps:
             x = features[t]
-            if x.dim() > 2:
-                x = x.flatten(1)
+            if x.dim() != 2:
+                x = as_rows(x)
             size = self.sizes[t]
             if not (x.dim() == 2 and x.shape[1] == size and x.dtype == self.dtype and x.device == self.device):
                 x = as_batch(x, features=size, dtype=self.dtype, device=self.device, name=t)

@@ -46,6 +46,26 @@ def _bump_buffer(module: Any, name: str, value: Any) -> None:
         _GENERATION[0] += 1
 
 
+def bump() -> None:
+    """Count a change of structure that no registration hook sees (a setting that scoring reads)."""
+    _GENERATION[0] += 1
+
+
+class Settings:
+    """Mixin: assigning one of ``scoring_settings`` (plain attributes that scoring reads) bumps :func:`generation`.
+
+    Caches keyed on the generation then re-read them (:meth:`PackedEstimators._structure
+    <reliability_wrapper.fused.PackedEstimators._structure>` compares their values).
+    """
+
+    scoring_settings: frozenset[str] = frozenset()
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        super().__setattr__(name, value)  # type: ignore[misc]
+        if name in self.scoring_settings:
+            _GENERATION[0] += 1
+
+
 def generation() -> int:
     """A counter that grows whenever any module, parameter or buffer is assigned (process-wide)."""
     if not _HANDLES:

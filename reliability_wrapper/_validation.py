@@ -101,6 +101,16 @@ def as_batch(
     return x
 
 
+def as_rows(x: torch.Tensor) -> torch.Tensor:
+    """A tap's capture as ``(batch, width)`` rows: later dimensions flattened, a 1-d capture one value per row.
+
+    A policy always runs on a batch, so the first dimension of what a tap reads is the
+    batch: a ``(batch,)`` capture (a value head's ``squeeze(-1)``) is ``batch`` rows of one
+    feature, not one row of ``batch`` features.
+    """
+    return x.flatten(1) if x.dim() > 2 else x.unsqueeze(1) if x.dim() == 1 else x
+
+
 def cast_finite(x: torch.Tensor, dtype: torch.dtype, name: str) -> torch.Tensor:
     """Finite ``x`` cast to ``dtype``; values beyond its range are named, not silently made inf.
 

@@ -17,6 +17,7 @@ from torch import nn
 
 from ._eval import full_precision, training
 from ._pair import PairEstimator, check_config
+from ._staleness import Settings
 from ._validation import check_flag
 from .networks import DEFAULT_HIDDEN, DEFAULT_OUT, mlp, resolve_seed, seeded
 from .standardizer import NeighbourStandardizer, RunningStandardizer
@@ -76,7 +77,7 @@ def softsign_distance(reference_out: torch.Tensor, evaluator_out: torch.Tensor, 
     return torch.where(ok, rel, torch.zeros_like(rel))
 
 
-class ReliabilityEstimator(PairEstimator):
+class ReliabilityEstimator(Settings, PairEstimator):
     """Reliability of a policy per state, from a frozen reference and a trained evaluator.
 
     Reliability: ``factor(z) * softsign(mean |Ref(z) - Evalu(z)|)`` (Eq. 14 on z-scored
@@ -123,6 +124,8 @@ class ReliabilityEstimator(PairEstimator):
     """
 
     trained_name = "evaluator"
+    #: plain attributes the packed scorer reads when it builds its copies: assigning one is noticed
+    scoring_settings = frozenset({"standardize", "far_decay", "far_in_loss"})
 
     @torch.inference_mode(False)  # built inside inference mode, its tensors could never be trained
     def __init__(
@@ -250,7 +253,10 @@ class ReliabilityEstimator(PairEstimator):
         :return: ``(batch,)`` tensor.
         """
         x = self._check(x)
-        return self(x) if len(x) else x.new_zeros(0)
+        if not len(x):
+            return x.new_zeros(0)
+        with self.scoring_mode():
+            return self(x)
 
     # -- training --------------------------------------------------------------
     def regularizer(self) -> torch.Tensor:

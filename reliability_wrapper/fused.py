@@ -62,7 +62,7 @@ from ._eval import training
 from ._packing import Pair, Stats, distance, groups_of, mlp_layers, pack, pairs_of, run, softsign_, standardizer_of
 from ._scoring import Layout, offsets_of
 from ._staleness import TensorKey, generation
-from ._validation import as_batch
+from ._validation import as_batch, as_rows
 from .estimator import ReliabilityEstimator, one_sided_abs
 from .keys import RELIABILITY, RND
 from .rnd import RNDEstimator
@@ -154,8 +154,12 @@ class PackedEstimators:
             raise ValueError(f"numpy_rows must be an int >= 0, got {numpy_rows!r}")
         self.numpy_rows = numpy_rows
         self._generation = -1  # structure: rebuilt when a module, parameter or buffer is assigned
+        # the estimators' own dicts (a ModuleDict's ``_modules``): deleting an entry registers nothing,
+        # so their lengths are watched too (an entry added or replaced bumps the generation)
+        self._maps = [getattr(m, "_modules", m) for m in (reliability, rnd)]
+        self._lens = (-1, -1)
         self._watch: TensorKey | None = None  # values: rebuilt when one changes in place or is replaced
-        self._signature: list[int] = []
+        self._signature: list[Any] = []
         self._layouts: dict[tuple[bool, str | None], Layout] = {}
         self._pairs: list[Pair] | None = None
         self._frozen: dict[Any, Any] = {}  # the loss's packed frozen networks (:func:`_frozen_pack`)
@@ -165,16 +169,18 @@ class PackedEstimators:
     def _structure(self) -> None:
         """The pairs, taps and widths, re-read when anything was assigned since (:func:`generation`)."""
         gen = generation()
-        if gen == self._generation:
+        maps = self._maps
+        if gen == self._generation and len(maps[0]) == self._lens[0] and len(maps[1]) == self._lens[1]:
             return
-        self._generation = gen
-        self.taps = list(self.reliability or self.rnd)
+        self._generation, self._lens = gen, (len(maps[0]), len(maps[1]))
+        self.taps = list(dict.fromkeys([*self.reliability, *self.rnd]))
         self._modules = [*self.reliability.values(), *self.rnd.values()]
         self._pairs = pairs_of(self.reliability, self.rnd)
-        self._sizes = {t: e.in_features for t, e in (self.reliability or self.rnd).items()}
+        self._sizes = {t: e.in_features for t, e in (*self.rnd.items(), *self.reliability.items())}
         self._tensors = [t for m in self._modules for t in (*m.parameters(), *m.buffers())]
         layers = [x for pr in self._pairs or () for x in (pr.est, pr.act, *pr.frozen, *pr.trained)]
-        signature = [id(x) for x in (*self._tensors, *self._modules, *layers)]  # all held here: ids stay unique
+        signature: list[Any] = [id(x) for x in (*self._tensors, *self._modules, *layers)]  # all held here: ids stay unique
+        signature += [(k, getattr(m, k)) for m in (x for e in self._modules for x in (e, standardizer_of(e))) if m is not None for k in sorted(getattr(m, "scoring_settings", ()))]
         if signature != self._signature:
             self._signature, self._watch = signature, None  # other networks or tensors: scoring's copies are rebuilt
             self._frozen.clear()
@@ -211,8 +217,8 @@ class PackedEstimators:
         out = {}
         for t in self.taps:
             x = features[t]
-            if x.dim() > 2:
-                x = x.flatten(1)
+            if x.dim() != 2:
+                x = as_rows(x)
             size = self._sizes[t]
             if not (x.dim() == 2 and x.shape[1] == size and x.dtype == dtype and x.device == device):
                 x = as_batch(x, features=size, dtype=dtype, device=device, name=t)
@@ -290,7 +296,7 @@ def all_finite(x: torch.Tensor) -> bool:
 def _check_finite(x: torch.Tensor, parts: Mapping[str, torch.Tensor]) -> None:
     if not all_finite(x):
         for name, part in parts.items():  # raises the unfused path's precise error
-            part = part.flatten(1) if part.dim() > 2 else part
+            part = as_rows(part)
             as_batch(part, features=part.shape[1], dtype=part.dtype, device=part.device, name=name)
 
 

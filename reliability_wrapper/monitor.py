@@ -14,7 +14,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from ._validation import MAX_SEED, ReliabilityInputError, cast_finite, check_flag, check_int
+from ._validation import MAX_SEED, ReliabilityInputError, as_rows, cast_finite, check_flag, check_int
 from .estimator import ReliabilityEstimator
 from .keys import BOTH, INPUT, RELIABILITY, RND, flat_key, term_key
 from ._pair import restoring, train_step
@@ -64,8 +64,7 @@ def _naming(where: str) -> Iterator[None]:
         raise type(exc)(f"{where}: {exc}") from exc
 
 
-def _flatten(x: torch.Tensor) -> torch.Tensor:
-    return x.flatten(1) if x.dim() > 2 else x
+_flatten = as_rows
 
 
 class ReliabilityMonitor(AtomicLoad):
@@ -149,6 +148,12 @@ class ReliabilityMonitor(AtomicLoad):
                     f"the policy fails on the {source} (shape {tuple(probe.shape)}): {exc}; "
                     "does it produce this policy's observations?"
                 ) from exc
+            for name, f in feats.items():  # the first dimension of a capture is the batch (see as_rows)
+                if f.dim() == 0 or f.shape[0] != probe.shape[0]:
+                    raise TapError(
+                        f"tap {name!r} read shape {tuple(f.shape)} for a batch of {probe.shape[0]} observations; "
+                        "a tap must read a tensor whose first dimension is the batch (pass select= to pick one)"
+                    )
             self.feature_sizes = {name: int(_flatten(f).shape[-1]) for name, f in feats.items()}
             ekw, rkw = dict(estimator_kwargs or {}), dict(rnd_kwargs or {})
             self.reliability = nn.ModuleDict()
@@ -247,8 +252,9 @@ class ReliabilityMonitor(AtomicLoad):
             scores = self._scorer(features, gate)
             if scores is not None:  # None: untrained (exact 0 needs the unfused path) or not fusable
                 return MonitorOutput(None, *scores)
-        checked = {n: self.reliability[n]._check(_flatten(features[n]), n) for n in self.feature_sizes}  # errors name the tap
-        rel = {n: self.reliability[n].reliability(checked[n]) for n in self.feature_sizes}
+        checked = {n: est._check(_flatten(features[n]), n) for n, est in self.reliability.items()}  # errors name the tap
+        checked.update({n: est._check(_flatten(features[n]), n) for n, est in self.rnd.items() if n not in checked})
+        rel = {n: est.reliability(checked[n]) for n, est in self.reliability.items()}
         if gate is not None and self.reliability[gate].far_decay is not None:
             est = self.reliability[gate]
             factor = est.prepare(checked[gate])[1]

@@ -95,7 +95,9 @@ class RNDEstimator(PairEstimator):
         :param x: ``(batch, in_features)`` floating tensor on this estimator's device.
         :return: ``(batch,)`` tensor.
         """
-        err = self(self._check(x))
+        x = self._check(x)
+        with self.scoring_mode():
+            err = self(x)
         big = torch.finfo(err.dtype).max
         return torch.nan_to_num(err, nan=big, posinf=big)
 

@@ -23,6 +23,8 @@ import math
 import torch
 from torch import nn
 
+from ._staleness import Settings
+
 
 def _quantile(m: torch.Tensor, q: float) -> torch.Tensor:
     """``torch.quantile(m, q)`` (linear interpolation; NaN if any value is NaN) from one sort, in few operations."""
@@ -33,7 +35,7 @@ def _quantile(m: torch.Tensor, q: float) -> torch.Tensor:
     return torch.where(srt[-1].isnan(), srt[-1], v)
 
 
-class RunningStandardizer(nn.Module):
+class RunningStandardizer(Settings, nn.Module):
     """Per-feature running mean and variance of trained states, plus the tail of ``m``.
 
     Update rate ``max(1 / (n + 1), momentum)`` after ``n`` updates: the first
@@ -47,6 +49,9 @@ class RunningStandardizer(nn.Module):
     :param min_std: smallest standard deviation, relative to the root mean square of all
         features' standard deviations (a constant feature would otherwise divide by 0).
     """
+
+    #: plain attributes the packed scorer reads when it builds its copies: assigning one is noticed
+    scoring_settings = frozenset({"decay", "min_std"})
 
     def __init__(
         self,
