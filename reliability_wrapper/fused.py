@@ -102,9 +102,9 @@ def _group_terms(
     p, n_rel = len(pairs), sum(pr.kind == RELIABILITY for pr in pairs)
     with torch.no_grad():
         fr = _frozen_pack(pairs, offsets, total, stats, cache)
-        frozen = run(fr, x_t, softsign_ if isinstance(act, nn.Softsign) else act, p)
+        frozen = run(fr, x_t, softsign_ if type(act) is nn.Softsign else act, p)
     tr = pack(pairs, "trained", offsets, total, stats)
-    trained = run(tr, x_t, F.softsign if isinstance(act, nn.Softsign) else act, p)
+    trained = run(tr, x_t, F.softsign if type(act) is nn.Softsign else act, p)
     d = frozen - trained  # (P, out, N): reference - evaluator, as the unfused loss
     out: Terms = {}
     if n_rel:

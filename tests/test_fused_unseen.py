@@ -239,3 +239,26 @@ def test_a_setting_assigned_after_a_score_is_seen(change: str) -> None:
     after = m.score(obs).reliability
     assert any(not torch.allclose(before[k], after[k], atol=1e-6) for k in before)  # the change matters here
     assert_agree(m, obs)
+
+
+class DoubledSoftsign(nn.Softsign):
+    """A subclass with its own forward: packed training must run it, not softsign."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return 2.0 * super().forward(x)
+
+
+def test_packed_training_runs_an_activation_subclass_as_written() -> None:
+    from reliability_wrapper.fused import fused_update
+
+    net = nn.Sequential(nn.Linear(3, 8), DoubledSoftsign(), nn.Linear(8, 4))
+    a = ReliabilityEstimator(3, network=net, seed=0)
+    b = ReliabilityEstimator(3, network=net, seed=0)
+    g = torch.Generator().manual_seed(0)
+    for _ in range(3):
+        t, i = torch.randn(32, 3, generator=g), torch.randn(32, 3, generator=g) * 3
+        la, lb = a.update(t, i), fused_update(b, t, i)
+        for k in la:
+            assert lb[k] == pytest.approx(la[k], rel=1e-4, abs=1e-7), k
+    x = torch.randn(6, 3)
+    torch.testing.assert_close(b.reliability(x), a.reliability(x), rtol=1e-4, atol=1e-6)
