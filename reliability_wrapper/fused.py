@@ -118,6 +118,12 @@ def _group_terms(
         cfg = [pr.est.config for pr in rel_pairs]
         powers = {c["p"] for c in cfg}
         power = powers.pop() if len(powers) == 1 else rel.new_tensor([c["p"] for c in cfg]).unsqueeze(1)
+        if any(pr.tap in stats and not pr.reads_z for pr in rel_pairs):
+            # first layers refolded onto z-scores (the factor in the loss, networks on raw rows): Eq. 18
+            # is over the networks' own parameters, so it is taken from them as they are
+            with torch.no_grad():
+                fr = pack(rel_pairs, "frozen", offsets, total, {})
+            tr = pack(rel_pairs, "trained", offsets, total, {})
         reg = rel.new_tensor([c["lam"] / c["p"] for c in cfg]) * distance(fr, tr, n_rel, power)
         loss = improve + rel.new_tensor([c["forget_weight"] for c in cfg]) * forget + reg
         for i, pr in enumerate(rel_pairs):

@@ -262,3 +262,20 @@ def test_packed_training_runs_an_activation_subclass_as_written() -> None:
             assert lb[k] == pytest.approx(la[k], rel=1e-4, abs=1e-7), k
     x = torch.randn(6, 3)
     torch.testing.assert_close(b.reliability(x), a.reliability(x), rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("kw", [{"far_in_loss": True}, {"far_in_loss": True, "p": 2.0, "lam": 1e-2}], ids=str)
+def test_packed_training_with_the_factor_in_the_loss_matches_unfused(kw: dict) -> None:
+    a, b = two_taps(estimator_kwargs=kw, seed=0), two_taps(estimator_kwargs=kw, seed=0)
+    for m in (a, b):  # another tap reading z-scores in the same group
+        m.reliability["h"] = ReliabilityEstimator(8, standardize=True, far_in_loss=True, seed=7)
+    b.fused = False
+    g = torch.Generator().manual_seed(0)
+    for _ in range(4):
+        obs, irr = torch.randn(64, 3, generator=g) * 0.3, torch.rand(64, 3, generator=g) * 2 - 1
+        la, lb = a.update(obs, irr), b.update(obs, irr)
+        for k in lb:
+            assert la[k] == pytest.approx(lb[k], rel=1e-4, abs=1e-8), k
+    for ea, eb in zip(a.reliability.values(), b.reliability.values()):
+        for pa, pb in zip(ea.evaluator.parameters(), eb.evaluator.parameters()):
+            torch.testing.assert_close(pa, pb, rtol=1e-4, atol=1e-6)
