@@ -118,8 +118,11 @@ class Layout:
         self.groups = [ScoreGroup(p, t, sizes, stats) for p, t in groups_of(pairs, taps, stacked)]
         self.rel_taps = [t for g in self.groups for t in g.rel_taps]
         self.unc_taps = [t for g in self.groups for t in g.unc_taps]
-        self.order = [*taps, BOTH]
-        self.reorder = [self.rel_taps != [t for t in taps if t in self.rel_taps], self.unc_taps != [t for t in taps if t in self.unc_taps]]
+        # dict order as the unfused path: each kind's taps in its own dict's order, then "both"
+        orders = [[pr.tap for pr in pairs if (pr.kind == RELIABILITY) == rel] for rel in (True, False)]
+        self.reorder: list[list[str] | None] = [
+            None if got == want else [*want, BOTH] for got, want in zip((self.rel_taps, self.unc_taps), orders)
+        ]
         rel = {pr.tap: pr for g in self.groups for pr in g.pairs if pr.kind == RELIABILITY}
         factor_taps = [t for t in self.rel_taps if rel[t].has_factor]
         gate = gate if gate in factor_taps else None
@@ -207,11 +210,10 @@ class Layout:
             unc = dict(zip(self.unc_taps, u.unbind(0)))
             if len(unc) > 1:
                 unc[BOTH] = u.mean(0)
-        # dict order as the unfused path: taps in order, then "both"
         if self.reorder[0]:
-            rel = {k: rel[k] for k in self.order if k in rel}
+            rel = {k: rel[k] for k in self.reorder[0] if k in rel}
         if self.reorder[1]:
-            unc = {k: unc[k] for k in self.order if k in unc}
+            unc = {k: unc[k] for k in self.reorder[1] if k in unc}
         return rel, unc
 
     def _factor(self, r: torch.Tensor, xts: list[torch.Tensor]) -> None:

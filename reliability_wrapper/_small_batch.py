@@ -175,7 +175,7 @@ class SmallBatch:
             unc = self._rows(us, self.unc_names, self.layout.reorder[1])
         return rel, unc
 
-    def _rows(self, parts: list[np.ndarray], names: list[str], reorder: bool, xcs: list[np.ndarray] | None = None) -> dict[str, torch.Tensor]:
+    def _rows(self, parts: list[np.ndarray], names: list[str], reorder: list[str] | None, xcs: list[np.ndarray] | None = None) -> dict[str, torch.Tensor]:
         """``(N, K)`` scores -> name -> ``(N,)`` tensor (with ``"both"``, their mean, for several taps).
 
         With ``xcs`` (the groups' centred rows) the scores are reliabilities and take their far-state factors.
@@ -202,6 +202,6 @@ class SmallBatch:
             np.multiply(np.add.reduce(s, axis=1), 1.0 / s.shape[1], out=rows[-1])
         out = {name: torch.from_numpy(row) for name, row in zip(names, rows)}
         if reorder:
-            out = {k: out[k] for k in self.layout.order if k in out}
+            out = {k: out[k] for k in reorder if k in out}
         return out
 

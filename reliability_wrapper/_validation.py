@@ -111,6 +111,25 @@ def as_rows(x: torch.Tensor) -> torch.Tensor:
     return x.flatten(1) if x.dim() > 2 else x.unsqueeze(1) if x.dim() == 1 else x
 
 
+def features_problem(features: Any, names: list[str]) -> str | None:
+    """What is wrong with a ``{tap: features}`` mapping for the estimators of taps ``names``, if anything
+    the estimators do not check themselves (a missing tap, a value that is no batch, ragged batches).
+    """
+    if not isinstance(features, Mapping):
+        return f"features must be a mapping tap name -> tensor, got {type(features).__name__}"
+    taps = list(dict.fromkeys(names))
+    missing = [t for t in taps if t not in features]
+    if missing:
+        return f"features lack the taps {missing} (got {list(features)}; expected {taps})"
+    odd = [t for t in taps if not isinstance(features[t], torch.Tensor) or features[t].dim() == 0]
+    if odd:
+        return f"features of taps {odd} are not batched tensors"
+    rows = {t: int(features[t].shape[0]) for t in taps}
+    if len(set(rows.values())) > 1:
+        return f"the taps' features have different numbers of rows {rows}; score one batch at a time"
+    return None
+
+
 def cast_finite(x: torch.Tensor, dtype: torch.dtype, name: str) -> torch.Tensor:
     """Finite ``x`` cast to ``dtype``; values beyond its range are named, not silently made inf.
 

@@ -14,7 +14,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from ._validation import MAX_SEED, ReliabilityInputError, as_rows, cast_finite, check_flag, check_int
+from ._validation import MAX_SEED, ReliabilityInputError, as_rows, cast_finite, check_flag, check_int, features_problem
 from .estimator import ReliabilityEstimator
 from .keys import BOTH, INPUT, RELIABILITY, RND, flat_key, term_key
 from ._pair import restoring, train_step
@@ -24,7 +24,7 @@ from .fused import PackedEstimators, all_finite
 from .rnd import RNDEstimator
 from .samplers import as_sampler, draw, observe, restored_on_error
 from .types import SamplerLike
-from .taps import TapError, TapModifiedError, TapSet, TapSpec, input_of
+from .taps import TapError, TapModifiedError, TapSet, TapSpec, check_rows, input_of
 
 
 
@@ -148,12 +148,7 @@ class ReliabilityMonitor(AtomicLoad):
                     f"the policy fails on the {source} (shape {tuple(probe.shape)}): {exc}; "
                     "does it produce this policy's observations?"
                 ) from exc
-            for name, f in feats.items():  # the first dimension of a capture is the batch (see as_rows)
-                if f.dim() == 0 or f.shape[0] != probe.shape[0]:
-                    raise TapError(
-                        f"tap {name!r} read shape {tuple(f.shape)} for a batch of {probe.shape[0]} observations; "
-                        "a tap must read a tensor whose first dimension is the batch (pass select= to pick one)"
-                    )
+            check_rows(feats, probe.shape[0])
             self.feature_sizes = {name: int(_flatten(f).shape[-1]) for name, f in feats.items()}
             ekw, rkw = dict(estimator_kwargs or {}), dict(rnd_kwargs or {})
             self.reliability = nn.ModuleDict()
@@ -239,11 +234,21 @@ class ReliabilityMonitor(AtomicLoad):
 
     # -- scoring -----------------------------------------------------------------
     def score_features(self, features: Mapping[str, torch.Tensor]) -> MonitorOutput:
-        """Scores of captured features (see :meth:`capture`); ``output`` is ``None``."""
-        if not torch.is_grad_enabled():
-            return self._score_features(features)
-        with torch.no_grad():
-            return self._score_features(features)
+        """Scores of captured features (see :meth:`capture`); ``output`` is ``None``.
+
+        :raises ReliabilityInputError: when a tap is missing, a value is not a tensor, or the
+            taps' batches have different numbers of rows (besides the estimators' own checks).
+        """
+        try:
+            if not torch.is_grad_enabled():
+                return self._score_features(features)
+            with torch.no_grad():
+                return self._score_features(features)
+        except (KeyError, ValueError, RuntimeError, AttributeError, TypeError) as exc:
+            problem = features_problem(features, [*self.reliability, *self.rnd])  # diagnosed after a failure only: a call that works pays nothing
+            if problem is None or isinstance(exc, ReliabilityInputError):
+                raise
+            raise ReliabilityInputError(problem) from exc
 
     @full_precision
     def _score_features(self, features: Mapping[str, torch.Tensor]) -> MonitorOutput:

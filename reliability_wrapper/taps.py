@@ -215,6 +215,20 @@ def _remove_hook(module: nn.Module, hook: _Hook) -> None:
                 getattr(module, extra, {}).pop(key, None)
 
 
+def check_rows(captures: Mapping[str, torch.Tensor], rows: int) -> None:
+    """Every capture's first dimension is the batch of ``rows`` observations, else :class:`TapError`.
+
+    What a tap reads is scored row by row (a 1-d capture as one feature per row), so a
+    tap inside a policy that reshapes its batch would score other rows than the observations.
+    """
+    for name, f in captures.items():
+        if f.dim() == 0 or f.shape[0] != rows:
+            raise TapError(
+                f"tap {name!r} read shape {tuple(f.shape)} for a batch of {rows} observations; "
+                "a tap must read a tensor whose first dimension is the batch (pass select= to pick one)"
+            )
+
+
 class TapSet:
     """Named taps attached together; usable as a context manager (detached on exit, also on error).
 

@@ -279,3 +279,27 @@ def test_packed_training_with_the_factor_in_the_loss_matches_unfused(kw: dict) -
     for ea, eb in zip(a.reliability.values(), b.reliability.values()):
         for pa, pb in zip(ea.evaluator.parameters(), eb.evaluator.parameters()):
             torch.testing.assert_close(pa, pb, rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("batch", [1, 70, 2100])  # numpy path, torch path, one group per tap
+def test_scores_keep_each_dicts_own_order_after_an_estimator_is_re_added(batch: int) -> None:
+    m = trained(two_taps(seed=0), (3,))
+    m.score(torch.randn(2, 3))
+    m.rnd["input"] = m.rnd.pop("input")  # RND's order is now h, input; reliability's input, h
+    out = m.score(torch.randn(batch, 3))
+    assert list(out.rnd) == ["h", "input", "both"] and list(out.reliability) == ["input", "h", "both"]
+    assert_agree(m, torch.randn(batch, 3))
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_score_features_names_a_missing_tap_and_ragged_batches(fused: bool) -> None:
+    from reliability_wrapper import ReliabilityInputError
+
+    m = trained(two_taps(seed=0), (3,))
+    m.fused = fused
+    feats = m.features(torch.randn(4, 3))
+    with pytest.raises(ReliabilityInputError, match=r"lack the taps \['h'\]"):
+        m.score_features({"input": feats["input"]})
+    with pytest.raises(ReliabilityInputError, match="different numbers of rows"):
+        m.score_features({"input": feats["input"], "h": feats["h"][:3]})
+    assert m.score_features(feats).reliability["both"].shape == (4,)
