@@ -14,7 +14,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from ._validation import MAX_SEED, ReliabilityInputError, cast_finite, check_flag, check_int
+from ._validation import MAX_SEED, ReliabilityInputError, as_rows, cast_finite, check_flag, check_int, features_problem
 from .estimator import ReliabilityEstimator
 from .keys import BOTH, INPUT, RELIABILITY, RND, flat_key, term_key
 from ._pair import restoring, train_step
@@ -24,7 +24,7 @@ from .fused import PackedEstimators, all_finite
 from .rnd import RNDEstimator
 from .samplers import as_sampler, draw, observe, restored_on_error
 from .types import SamplerLike
-from .taps import TapError, TapModifiedError, TapSet, TapSpec, input_of
+from .taps import TapError, TapModifiedError, TapSet, TapSpec, check_rows, input_of
 
 
 
@@ -64,8 +64,7 @@ def _naming(where: str) -> Iterator[None]:
         raise type(exc)(f"{where}: {exc}") from exc
 
 
-def _flatten(x: torch.Tensor) -> torch.Tensor:
-    return x.flatten(1) if x.dim() > 2 else x
+_flatten = as_rows
 
 
 class ReliabilityMonitor(AtomicLoad):
@@ -149,6 +148,7 @@ class ReliabilityMonitor(AtomicLoad):
                     f"the policy fails on the {source} (shape {tuple(probe.shape)}): {exc}; "
                     "does it produce this policy's observations?"
                 ) from exc
+            check_rows(feats, probe.shape[0])
             self.feature_sizes = {name: int(_flatten(f).shape[-1]) for name, f in feats.items()}
             ekw, rkw = dict(estimator_kwargs or {}), dict(rnd_kwargs or {})
             self.reliability = nn.ModuleDict()
@@ -234,11 +234,21 @@ class ReliabilityMonitor(AtomicLoad):
 
     # -- scoring -----------------------------------------------------------------
     def score_features(self, features: Mapping[str, torch.Tensor]) -> MonitorOutput:
-        """Scores of captured features (see :meth:`capture`); ``output`` is ``None``."""
-        if not torch.is_grad_enabled():
-            return self._score_features(features)
-        with torch.no_grad():
-            return self._score_features(features)
+        """Scores of captured features (see :meth:`capture`); ``output`` is ``None``.
+
+        :raises ReliabilityInputError: when a tap is missing, a value is not a tensor, or the
+            taps' batches have different numbers of rows (besides the estimators' own checks).
+        """
+        try:
+            if not torch.is_grad_enabled():
+                return self._score_features(features)
+            with torch.no_grad():
+                return self._score_features(features)
+        except (KeyError, ValueError, RuntimeError, AttributeError, TypeError) as exc:
+            problem = features_problem(features, [*self.reliability, *self.rnd])  # diagnosed after a failure only: a call that works pays nothing
+            if problem is None or isinstance(exc, ReliabilityInputError):
+                raise
+            raise ReliabilityInputError(problem) from exc
 
     @full_precision
     def _score_features(self, features: Mapping[str, torch.Tensor]) -> MonitorOutput:
@@ -247,8 +257,9 @@ class ReliabilityMonitor(AtomicLoad):
             scores = self._scorer(features, gate)
             if scores is not None:  # None: untrained (exact 0 needs the unfused path) or not fusable
                 return MonitorOutput(None, *scores)
-        checked = {n: self.reliability[n]._check(_flatten(features[n]), n) for n in self.feature_sizes}  # errors name the tap
-        rel = {n: self.reliability[n].reliability(checked[n]) for n in self.feature_sizes}
+        checked = {n: est._check(_flatten(features[n]), n) for n, est in self.reliability.items()}  # errors name the tap
+        checked.update({n: est._check(_flatten(features[n]), n) for n, est in self.rnd.items() if n not in checked})
+        rel = {n: est.reliability(checked[n]) for n, est in self.reliability.items()}
         if gate is not None and self.reliability[gate].far_decay is not None:
             est = self.reliability[gate]
             factor = est.prepare(checked[gate])[1]
