@@ -43,7 +43,7 @@ from reliability_wrapper.guard import accept_rates
 from reliability_wrapper.integrations.mlflow import DEFAULT_TRACKING_URI, RunLogger
 from reliability_wrapper.metrics import auroc
 from reliability_wrapper.pointmass import N_ACTIONS, OBS_DIM, ConsistentStateSampler, decode_observation
-from reliability_wrapper.pointmass import goal_seeking_policy, grid_starts, ring_starts, rollout, score_map
+from reliability_wrapper.pointmass import goal_seeking_policy, grid_starts, quadrant_of, ring_starts, rollout, score_map
 from reliability_wrapper.pointmass.odd import NEAR_GOAL, map_accept_rates, odd_map, visited_regions
 
 from jobs import cli, run_jobs
@@ -130,9 +130,7 @@ def out_of_domain(cfg: Config, seed: int) -> np.ndarray:
     expert = goal_seeking_policy(cfg.expert_damping)
     obs = np.concatenate([states_of(expert, ring_starts(cfg.holdout_starts, 30 + 10 * seed + q, q)) for q in (1, 2, 3, 4) if q != cfg.quadrant])
     pos, _ = decode_observation(obs)
-    angle = np.mod(np.arctan2(pos[:, 1], pos[:, 0]), 2 * np.pi)
-    in_wedge = (angle >= np.pi / 2 * (cfg.quadrant - 1)) & (angle < np.pi / 2 * cfg.quadrant)
-    return obs[(np.hypot(pos[:, 0], pos[:, 1]) > NEAR_GOAL) & ~in_wedge]
+    return obs[(np.hypot(pos[:, 0], pos[:, 1]) > NEAR_GOAL) & (quadrant_of(pos) != cfg.quadrant)]
 
 
 def greedy_of(policy: nn.Module):

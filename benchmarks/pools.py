@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from reliability_wrapper import ReliabilityMonitor, ReliabilitySwitch, by_reliability, by_rnd
-from reliability_wrapper.pointmass import RolloutResult, ring_starts, rollout
+from reliability_wrapper.pointmass import RolloutResult, quadrant_of, ring_starts, rollout
 
 from common import AgentConfig, TrainedAgent, q_values
 
@@ -96,8 +96,7 @@ def rebuild(state: MemberState, sampler) -> Member:
 
 def start_quadrant(points: np.ndarray) -> np.ndarray:
     """Quadrant ``1..4`` of each point's angle, ``[pi/2 (i-1), pi/2 i)`` as in Eq. 19 (the origin is 1)."""
-    theta = np.mod(np.arctan2(points[:, 1], points[:, 0]), 2.0 * np.pi)
-    return np.minimum((theta // (np.pi / 2.0)).astype(int), 3) + 1
+    return quadrant_of(points)
 
 
 def success_observations(monitor: ReliabilityMonitor, starts: np.ndarray, eps: float, seed: int) -> tuple[np.ndarray, float]:

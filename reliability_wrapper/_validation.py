@@ -28,6 +28,7 @@ import numbers
 from collections.abc import Iterable, Mapping
 from typing import Any
 
+import numpy as np
 import torch
 
 
@@ -136,7 +137,7 @@ def _scalar(x: Any) -> Any:
 
 
 def _is_bool(x: Any) -> bool:
-    return isinstance(x, bool) or type(x).__name__ == "bool_" or (isinstance(x, torch.Tensor) and x.dtype == torch.bool)
+    return isinstance(x, (bool, np.bool_)) or (isinstance(x, torch.Tensor) and x.dtype == torch.bool)  # numpy 2 names np.bool_ "bool"
 
 
 def _is_real(x: Any) -> bool:

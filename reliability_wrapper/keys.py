@@ -8,8 +8,8 @@ Two kinds of score, each per tap (``"input"``, ``"features"`` or a layer's name,
 
 Flat stores (logs, MLflow metrics, SB3 ``info``) use ``"<kind>/<tap>"``; TensorDicts use the
 nested key ``(<kind>, <tap>)``. Training terms (``"loss"``, and for reliability ``"improve"``,
-``"forget"``, ``"reg"``) are ``"<term>/<kind>/<tap>"`` and ``(<term>, <kind>, <tap>)``: a flat key
-is always the nested key joined with ``"/"``.
+``"forget"``, ``"regularizer"``: :data:`TERMS`) are ``"<term>/<kind>/<tap>"`` and
+``(<term>, <kind>, <tap>)``: a flat key is always the nested key joined with ``"/"``.
 """
 
 from __future__ import annotations
@@ -21,6 +21,8 @@ INPUT = "input"
 FEATURES = "features"
 LOSS = "loss"
 KINDS = (RELIABILITY, RND)
+#: the training terms an update reports: RND has ``"loss"`` only, reliability all four (Eqs. 15-18)
+TERMS = (LOSS, "improve", "forget", "regularizer")
 
 
 def flat_key(kind: str, tap: str) -> str:

@@ -224,14 +224,15 @@ class ReliabilityLoss(LossModule):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Loss terms of one replay batch (:meth:`ReliabilityMonitor.loss`, packed when the monitor is fused).
 
-        Also ``("reliability", <tap>)``, the batch's mean reliability (detached).
+        Also ``("reliability", <tap>)`` and ``("rnd", <tap>)``, the batch's mean scores (detached), the
+        nested form of what :meth:`update` returns (:func:`~reliability_wrapper.keys.batch_scores`).
 
         :param tensordict: a replay sample with ``observation_key``.
         :return: a TensorDict of scalars under ``(term, kind, tap)``.
         """
         out: dict[Any, torch.Tensor] = dict(self.monitor.loss(self._observations(tensordict)))
-        for name in self.monitor.reliability:
-            out[nested_key(RELIABILITY, name)] = -out[("improve", RELIABILITY, name)].detach()
+        scores = batch_scores({"/".join(key): value.detach() for key, value in out.items()})
+        out.update({tuple(key.split("/")): value for key, value in scores.items()})
         return TensorDict(out, batch_size=[])
 
     def update(self, tensordict: TensorDictBase) -> dict[str, float]:

@@ -35,7 +35,7 @@ from .env import (
     observation_from_state,
     ring_starts,
 )
-from .regions import inside_arena, on_ring, outside_arena
+from .regions import inside_arena, on_ring, outside_arena, quadrant_of
 from .rollout import RolloutResult, ScoreMap, evaluate_grid, evaluate_ring, rollout, score_map
 from .sampler import ConsistentStateSampler, consistent_frames
 from .sparse import SparsePointMassEnv, SparsePointMassVecEnv
@@ -100,6 +100,7 @@ __all__ = [
     "observation_from_state",
     "on_ring",
     "outside_arena",
+    "quadrant_of",
     "ring_starts",
     "rollout",
     "score_map",

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import numpy as np
 
+from .._validation import check_number
 from .env import FORCES, OBS_DIM, decode_observation
 
 Policy = Callable[[np.ndarray], np.ndarray]
@@ -17,6 +19,7 @@ def goal_seeking_policy(damping: float = 0.5) -> Policy:
     :param damping: weight of the velocity damping term.
     :return: a batched policy (no scores).
     """
+    damping = check_number("damping", damping, low=-math.inf)  # NaN would pick action 1 everywhere
 
     def policy(obs: np.ndarray) -> np.ndarray:
         if obs.ndim != 2 or obs.shape[1] != OBS_DIM:

@@ -35,6 +35,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from .._validation import check_flag, check_int
+
 ARENA_HALF = 400.0
 GOAL_RADIUS = 10.0
 GOAL = (0.0, 0.0)
@@ -55,6 +57,10 @@ RING_OUTER = 300.0
 OUT_PENALTY = -10.0
 DEV_SCALE = 400.0 * math.sqrt(2.0)
 GRID_COORDS = np.arange(-700.0, 701.0, 70.0)
+NO_RENDER = (
+    "{} has no render modes (render_mode must be None); draw roll-outs with "
+    "reliability_wrapper.pointmass.plots (trajectories, score maps) instead"
+)
 
 
 def _make_forces() -> np.ndarray:
@@ -237,9 +243,12 @@ def check_quadrant(quadrant: int | None) -> int | None:
     :param quadrant: ``None`` (the whole ring) or ``1..4``.
     :return: the quadrant.
     """
-    if quadrant is not None and (isinstance(quadrant, bool) or quadrant not in (1, 2, 3, 4)):
-        raise ValueError(f"quadrant must be None or one of 1, 2, 3, 4, got {quadrant!r}")
-    return quadrant
+    if quadrant is None:
+        return None
+    try:
+        return check_int("quadrant", quadrant, low=1, high=4)
+    except ValueError:
+        raise ValueError(f"quadrant must be None or one of the ints 1, 2, 3, 4, got {quadrant!r}") from None
 
 
 def ring_starts(n: int, rng: np.random.Generator | int | None, quadrant: int | None = None) -> np.ndarray:
@@ -254,7 +263,8 @@ def ring_starts(n: int, rng: np.random.Generator | int | None, quadrant: int | N
     :param quadrant: ``None`` for the whole ring, ``1..4`` for Eq. 19.
     :return: positions, shape ``(n, 2)``.
     """
-    check_quadrant(quadrant)
+    quadrant = check_quadrant(quadrant)
+    n = check_int("n", n, low=0)
     if not isinstance(rng, np.random.Generator):
         rng = np.random.default_rng(rng)
     lo, hi = (0.0, 2.0 * np.pi) if quadrant is None else (np.pi / 2.0 * (quadrant - 1), np.pi / 2.0 * quadrant)
@@ -320,7 +330,7 @@ class PointMassGoalEnv(gym.Env[np.ndarray, np.int64]):
             raise ValueError(f"max_steps must be a positive int, got {max_steps!r}")
         self.quadrant = check_quadrant(quadrant)
         self.start = None if start is None else as_point(start, "start")
-        self.terminate_outside = bool(terminate_outside)
+        self.terminate_outside = check_flag("terminate_outside", terminate_outside)
         self.max_steps = int(max_steps)
         self.render_mode = None
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(OBS_DIM,), dtype=np.float32)
@@ -382,6 +392,13 @@ class PointMassGoalEnv(gym.Env[np.ndarray, np.int64]):
         truncated = (not terminated) and self._steps >= self.max_steps
         self._done = terminated or truncated
         return flatten_frames(self._frames), reward, terminated, truncated, self._info(d_after, reached)
+
+    def render(self) -> None:
+        """Not supported: the env has no render modes (draw roll-outs with :mod:`reliability_wrapper.pointmass.plots`).
+
+        :raises NotImplementedError: always.
+        """
+        raise NotImplementedError(NO_RENDER.format(type(self).__name__))
 
     def _info(self, distance: np.ndarray, reached: bool) -> dict[str, Any]:
         assert self._pos is not None

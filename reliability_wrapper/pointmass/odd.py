@@ -20,7 +20,7 @@ import torch
 
 from ..guard import accept_rates
 from .env import RING_INNER, RING_OUTER
-from .regions import inside_arena, on_ring
+from .regions import inside_arena, on_ring, quadrant_of
 from .rollout import GRID_EXTENT, RolloutResult, ScoreMap
 from .sampler import consistent_frames
 
@@ -41,8 +41,7 @@ def regions(positions: Any) -> dict[str, np.ndarray]:
     :return: region name -> ``(n,)`` boolean mask.
     """
     p = np.asarray(positions, dtype=np.float64)
-    angle = np.mod(np.arctan2(p[:, 1], p[:, 0]), 2.0 * np.pi)
-    quadrant = np.minimum((angle // (np.pi / 2.0)).astype(int), 3) + 1
+    quadrant = quadrant_of(p)
     ring = on_ring(p, RING_INNER, RING_OUTER)
     inside = inside_arena(p)
     near = np.hypot(p[:, 0], p[:, 1]) < NEAR_GOAL

@@ -1,4 +1,4 @@
-"""Regions of the point-mass plane: inside or outside the arena (Eq. 5), on the training ring (Eq. 4)."""
+"""Regions of the point-mass plane: inside or outside the arena (Eq. 5), on the training ring (Eq. 4), quadrants (Eq. 19)."""
 
 from __future__ import annotations
 
@@ -44,3 +44,17 @@ def on_ring(starts: Any, inner: float = RING_INNER, outer: float = RING_OUTER) -
     """
     d = np.hypot(*_points(starts).T)
     return (d >= inner) & (d <= outer)
+
+
+def quadrant_of(positions: Any) -> np.ndarray:
+    """Quadrant ``1..4`` of each position's angle, ``[pi/2 (i-1), pi/2 i)`` as in Eq. 19.
+
+    A point on an axis belongs to the quadrant that starts there: ``(+x, 0)`` to 1, ``(0, +y)``
+    to 2, ``(-x, 0)`` to 3, ``(0, -y)`` to 4; the origin (no angle) to 1.
+
+    :param positions: positions, ``(B, 2)``.
+    :return: int array, ``(B,)``.
+    """
+    p = _points(positions)
+    angle = np.mod(np.arctan2(p[:, 1], p[:, 0]), 2.0 * np.pi)
+    return np.minimum((angle // (np.pi / 2.0)).astype(int), 3) + 1

@@ -12,6 +12,7 @@ step ``t`` was chosen in; the state reached by the last step is not scored.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -19,6 +20,7 @@ from typing import Any
 import numpy as np
 from scipy.stats import binned_statistic_2d
 
+from .._validation import check_int, check_number
 from .env import MAX_STEPS, N_ACTIONS, grid_starts, ring_starts
 from .env import is_outside as _is_outside
 from .vector import PointMassBatch
@@ -118,6 +120,23 @@ def _split_output(out: Any, n: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
             raise ValueError(f"score {name!r} must have shape ({n},), got {v.shape}")
         out_scores[str(name)] = v
     return a.astype(np.int64), out_scores
+
+
+def _bins(bins: Any) -> tuple[int, int]:
+    pair = (bins, bins) if not isinstance(bins, (tuple, list)) else tuple(bins)
+    if len(pair) != 2:
+        raise ValueError(f"bins must be a positive int or a pair (nx, ny) of them, got {bins!r}")
+    return check_int("bins[0]", pair[0]), check_int("bins[1]", pair[1])
+
+
+def _extent(extent: Any) -> tuple[float, float, float, float]:
+    e = tuple(extent) if isinstance(extent, (tuple, list, np.ndarray)) else ()
+    if len(e) != 4:
+        raise ValueError(f"extent must be (xmin, xmax, ymin, ymax), got {extent!r}")
+    x0, x1, y0, y1 = (check_number(f"extent[{i}]", v, low=-math.inf) for i, v in enumerate(e))
+    if not (x0 < x1 and y0 < y1):
+        raise ValueError(f"extent must be (xmin, xmax, ymin, ymax) with xmin < xmax and ymin < ymax, got {extent!r}")
+    return x0, x1, y0, y1
 
 
 def rollout(
@@ -245,7 +264,8 @@ def score_map(
         raise ValueError("score_map needs positions: roll out with record_trajectories=True")
     if key not in result.scores:
         raise KeyError(f"no score {key!r} in the result; it has {sorted(result.scores)}")
-    nx, ny = (bins, bins) if isinstance(bins, int) else bins
+    nx, ny = _bins(bins)
+    extent = _extent(extent)
     rng = [[extent[0], extent[1]], [extent[2], extent[3]]]
     mask = result.step_mask & np.isfinite(result.scores[key])
     xy = result.positions[:, :-1][mask]

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import torch
 
+from .._validation import check_number
 from .env import FRAME_DIM, GOAL, N_FRAMES, OBS_DIM, POS_SCALE, TERMINAL_SPEED, VEL_SCALE
 
 
@@ -55,12 +56,8 @@ class ConsistentStateSampler:
     """
 
     def __init__(self, half_width: float = 800.0, max_speed: float = TERMINAL_SPEED) -> None:
-        if not half_width > 0:
-            raise ValueError(f"half_width must be > 0, got {half_width}")
-        if not max_speed >= 0:
-            raise ValueError(f"max_speed must be >= 0, got {max_speed}")
-        self.half_width = float(half_width)
-        self.max_speed = float(max_speed)
+        self.half_width = check_number("half_width", half_width, inclusive=False)  # finite: inf draws inf/NaN states
+        self.max_speed = check_number("max_speed", max_speed)
         self.obs_dim = OBS_DIM
 
     def sample_states(self, n: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:

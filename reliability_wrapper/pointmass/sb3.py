@@ -11,16 +11,18 @@ try:
 except ImportError as exc:  # pragma: no cover - depends on the environment
     raise ImportError("reliability_wrapper.pointmass.sb3 needs stable-baselines3: pip install 'reliability-wrapper[sb3]'") from exc
 
-from .vector import PointMassVecEnv
+from .vector import INFO_KEYS, PointMassVecEnv
 
 
 class PointMassSB3VecEnv(VecEnv):
     """SB3 ``VecEnv`` over :class:`PointMassVecEnv`.
 
-    ``dones = terminated | truncated``; on a done copy the info has
-    ``terminal_observation`` and ``TimeLimit.truncated`` (truncated and not
-    terminated) and describes the ending state; the returned observation is the
-    next episode's first. Attributes are shared by all copies: ``get_attr``
+    ``dones = terminated | truncated``; every info has the single env's keys
+    (``position``, ``velocity``, ``distance``, ``reached``, ``is_success``, ``outside``)
+    and ``TimeLimit.truncated`` (truncated and not terminated), as ``DummyVecEnv`` of
+    :class:`~reliability_wrapper.pointmass.PointMassGoalEnv` gives them; on a done copy
+    they describe the ending state and ``terminal_observation`` is added; the
+    returned observation is the next episode's first. Attributes are shared by all copies: ``get_attr``
     returns the vector env's value once per index, ``set_attr`` and
     ``env_method`` act on the vector env once.
 
@@ -58,23 +60,21 @@ class PointMassSB3VecEnv(VecEnv):
         self._actions = None
         dones = terminated | truncated
         infos = self._per_env(info, dones, info.get("final_info", {}))
+        for i, row in enumerate(infos):  # DummyVecEnv sets it on every step
+            row["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
         for i in np.flatnonzero(dones):
             infos[i]["terminal_observation"] = info["final_obs"][i]
-            infos[i]["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
         return obs, reward.astype(np.float32), dones, infos
 
     def _per_env(self, info: dict[str, Any], dones: np.ndarray, final: dict[str, Any]) -> list[dict[str, Any]]:
-        cols = {k: np.where(dones, final[k], info[k]) if final else info[k] for k in ("distance", "reached")}
-        cols["position"] = np.where(dones[:, None], final["position"], info["position"]) if final else info["position"]
-        return [
-            {
-                "position": cols["position"][i].copy(),
-                "distance": float(cols["distance"][i]),
-                "reached": bool(cols["reached"][i]),
-                "is_success": bool(cols["reached"][i]),
-            }
-            for i in range(self.num_envs)
-        ]
+        """One info dict per copy, as ``DummyVecEnv`` of the single env gives (the ending state's on a done copy)."""
+        cols = {}
+        for key in INFO_KEYS:
+            value = info[key]
+            if final:
+                value = np.where(dones.reshape(-1, *([1] * (value.ndim - 1))), final[key], value)
+            cols[key] = value
+        return [{k: (v[i].copy() if v.ndim > 1 else v[i].item()) for k, v in cols.items()} for i in range(self.num_envs)]
 
     def close(self) -> None:
         self.venv.close()

@@ -22,7 +22,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from .env import MAX_STEPS, N_ACTIONS, OBS_DIM, goal_distance, is_outside, physics_step, push_frame, frame_from_state
+from .._validation import check_number
+from .env import MAX_STEPS, N_ACTIONS, NO_RENDER, OBS_DIM, goal_distance, is_outside, physics_step, push_frame, frame_from_state
 from .vector import BatchStep, PointMassBatch, PointMassVecEnv, INFO_KEYS
 
 SPARSE_GOAL_RADIUS = 40.0
@@ -45,6 +46,8 @@ def far_starts(n: int, rng: np.random.Generator, inner: float = FAR_INNER, outer
 
 
 def _check_radii(goal_radius: float, inner: float, outer: float) -> None:
+    for name, value in (("goal_radius", goal_radius), ("far_inner", inner), ("far_outer", outer)):
+        check_number(name, value)  # a real, finite number (inf would draw infinite starts)
     if not (0 < goal_radius < inner <= outer):
         raise ValueError(f"need 0 < goal_radius < far_inner <= far_outer, got {goal_radius}, {inner}, {outer}")
 
@@ -138,6 +141,13 @@ class SparsePointMassEnv(gym.Env[np.ndarray, np.int64]):
         self.action_space = spaces.Discrete(N_ACTIONS)
         self.render_mode = None
         self._done = True
+
+    def render(self) -> None:
+        """Not supported: the env has no render modes.
+
+        :raises NotImplementedError: always.
+        """
+        raise NotImplementedError(NO_RENDER.format(type(self).__name__))
 
     def _info(self) -> dict[str, Any]:
         info = self._core.info()

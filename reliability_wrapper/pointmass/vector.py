@@ -26,12 +26,14 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from .._validation import check_flag
 from .env import (
     FRAME_DIM,
     GOAL_RADIUS,
     MAX_STEPS,
     N_ACTIONS,
     N_FRAMES,
+    NO_RENDER,
     OBS_DIM,
     as_point,
     check_quadrant,
@@ -84,7 +86,7 @@ class PointMassBatch:
         if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
             raise ValueError(f"max_steps must be a positive int, got {max_steps!r}")
         self.num_envs = int(num_envs)
-        self.terminate_outside = bool(terminate_outside)
+        self.terminate_outside = check_flag("terminate_outside", terminate_outside)
         self.max_steps = int(max_steps)
         self.pos = np.zeros((self.num_envs, 2))
         self.vel = np.zeros((self.num_envs, 2))
@@ -249,6 +251,13 @@ class PointMassVecEnv(VectorEnv):
             infos.update({"final_info": final_info, "_final_info": done.copy()})
         infos.update(self._with_masks(self._core.info()))
         return obs, out.reward, out.terminated, out.truncated, infos
+
+    def render(self) -> None:
+        """Not supported: the env has no render modes.
+
+        :raises NotImplementedError: always.
+        """
+        raise NotImplementedError(NO_RENDER.format(type(self).__name__))
 
     def _with_masks(self, info: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         out: dict[str, np.ndarray] = {}
