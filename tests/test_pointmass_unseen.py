@@ -300,3 +300,12 @@ def test_gymnasium_module_id_form_works_in_a_fresh_process() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True).stdout
     assert out.strip() == f"(20,) {ENV_ID}"
+
+
+def test_numpy_bools_are_flags_in_the_core_too() -> None:
+    """numpy 2 names ``np.bool_`` "bool": a numpy flag (what ``arr.any()`` returns) must still read as a flag."""
+    from reliability_wrapper import ReliabilityEstimator
+
+    assert ReliabilityEstimator(4, hidden=(4,), out_features=2, standardize=np.False_).standardize is False
+    with pytest.raises(ValueError, match="standardize"):
+        ReliabilityEstimator(4, standardize="False")
