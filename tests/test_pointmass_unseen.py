@@ -309,3 +309,63 @@ def test_numpy_bools_are_flags_in_the_core_too() -> None:
     assert ReliabilityEstimator(4, hidden=(4,), out_features=2, standardize=np.False_).standardize is False
     with pytest.raises(ValueError, match="standardize"):
         ReliabilityEstimator(4, standardize="False")
+
+
+def _same_outputs(ref: tuple, new: tuple) -> None:
+    """``reset`` or ``step`` results: arrays equal, and the info dict key for key (final_obs row by row)."""
+    for x, y in zip(ref[:-1], new[:-1]):
+        np.testing.assert_array_equal(x, y)
+    info_ref, info_new = ref[-1], new[-1]
+    assert info_ref.keys() == info_new.keys(), set(info_ref) ^ set(info_new)
+    for key, value in info_ref.items():
+        if key == "final_obs":
+            done = info_ref["_final_obs"]
+            np.testing.assert_array_equal(np.stack(value[done]), np.stack(info_new[key][done]))
+        elif key == "final_info":
+            _same_outputs((value,), (info_new[key],))
+        else:
+            np.testing.assert_array_equal(value, info_new[key], err_msg=key)
+
+
+@pytest.mark.parametrize("mode", ["NextStep", "Disabled", "SameStep"])
+def test_every_autoreset_mode_matches_sync_vector_env(mode: str) -> None:
+    from gymnasium.vector import AutoresetMode
+
+    n, limit = 4, 6
+    sync = SyncVectorEnv([lambda: PointMassGoalEnv(max_steps=limit) for _ in range(n)], autoreset_mode=AutoresetMode(mode))
+    mine = PointMassVecEnv(n, max_steps=limit, autoreset_mode=mode)
+    assert mine.metadata["autoreset_mode"] is AutoresetMode(mode) is mine.autoreset_mode
+    _same_outputs(sync.reset(seed=9), mine.reset(seed=9))
+    rng = np.random.default_rng(3)
+    ended = 0
+    for t in range(4 * limit):
+        a = rng.integers(0, 9, n)
+        a[0] = 3  # copy 0 runs out of the arena only after many steps: truncated
+        ref, new = sync.step(a), mine.step(a)
+        _same_outputs(ref, new)
+        done = ref[2] | ref[3]
+        ended += int(done.sum())
+        if mode == "Disabled" and done.any():
+            with pytest.raises(RuntimeError, match="reset_mask"):
+                mine.step(a)
+            seeds = [100 + t + i for i in range(n)]
+            _same_outputs(sync.reset(seed=seeds, options={"reset_mask": done}), mine.reset(seed=seeds, options={"reset_mask": done}))
+    assert ended >= n
+
+
+def test_next_step_mode_takes_gymnasium_observation_wrappers_and_sb3_refuses_it() -> None:
+    from gymnasium.wrappers import vector as vector_wrappers
+
+    from reliability_wrapper.pointmass.sb3 import PointMassSB3VecEnv
+
+    env = vector_wrappers.NormalizeObservation(gym.make_vec(ENV_ID, 3, autoreset_mode="NextStep", max_steps=3))
+    env.reset(seed=0)
+    for _ in range(5):
+        obs, *_ = env.step(np.array([1, 2, 3]))
+    assert obs.shape == (3, 20) and np.all(np.isfinite(obs))
+    with pytest.raises(ValueError, match="SAME_STEP"):
+        PointMassSB3VecEnv(PointMassVecEnv(2, autoreset_mode="NextStep"))
+    with pytest.raises(ValueError, match="autoreset_mode"):
+        PointMassVecEnv(2, autoreset_mode="next")
+    with pytest.raises(ValueError, match="reset_mask"):
+        PointMassVecEnv(2).reset(seed=0, options={"reset_mask": [True, False]})

@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from gymnasium.vector import AutoresetMode
 
 try:
     from stable_baselines3.common.vec_env import VecEnv
@@ -30,6 +31,8 @@ class PointMassSB3VecEnv(VecEnv):
     """
 
     def __init__(self, venv: PointMassVecEnv) -> None:
+        if venv.autoreset_mode is not AutoresetMode.SAME_STEP:
+            raise ValueError(f"the SB3 VecEnv needs a PointMassVecEnv with autoreset_mode SAME_STEP, got {venv.autoreset_mode}")
         self.venv = venv
         self._actions: np.ndarray | None = None
         super().__init__(venv.num_envs, venv.single_observation_space, venv.single_action_space)

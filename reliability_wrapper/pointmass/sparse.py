@@ -21,6 +21,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from gymnasium.vector import AutoresetMode
 
 from .._validation import check_number
 from .env import MAX_STEPS, N_ACTIONS, NO_RENDER, OBS_DIM, goal_distance, is_outside, physics_step, push_frame, frame_from_state
@@ -77,7 +78,7 @@ class SparseBatch(PointMassBatch):
 
 
 class SparsePointMassVecEnv(PointMassVecEnv):
-    """Batched sparse task (gymnasium vector API, ``SAME_STEP`` autoreset like :class:`PointMassVecEnv`).
+    """Batched sparse task (gymnasium vector API, autoreset modes as :class:`PointMassVecEnv`, ``SAME_STEP`` by default).
 
     :param num_envs: number of copies.
     :param goal_radius: radius of the goal disc.
@@ -85,6 +86,7 @@ class SparsePointMassVecEnv(PointMassVecEnv):
     :param far_outer: outer radius of the start ring.
     :param max_steps: episode length limit.
     :param render_mode: only ``None`` is supported.
+    :param autoreset_mode: as :class:`PointMassVecEnv`'s.
     """
 
     def __init__(
@@ -96,9 +98,10 @@ class SparsePointMassVecEnv(PointMassVecEnv):
         far_outer: float = FAR_OUTER,
         max_steps: int = MAX_STEPS,
         render_mode: str | None = None,
+        autoreset_mode: AutoresetMode | str = AutoresetMode.SAME_STEP,
     ) -> None:
         _check_radii(goal_radius, far_inner, far_outer)
-        super().__init__(num_envs, max_steps=max_steps, render_mode=render_mode)
+        super().__init__(num_envs, max_steps=max_steps, render_mode=render_mode, autoreset_mode=autoreset_mode)
         self._core = SparseBatch(self.num_envs, goal_radius, self.max_steps)
         self.goal_radius, self.far_inner, self.far_outer = float(goal_radius), float(far_inner), float(far_outer)
 
