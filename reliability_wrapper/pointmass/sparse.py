@@ -21,8 +21,10 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from gymnasium.vector import AutoresetMode
 
-from .env import MAX_STEPS, N_ACTIONS, OBS_DIM, goal_distance, is_outside, physics_step, push_frame, frame_from_state
+from .._validation import check_number
+from .env import MAX_STEPS, N_ACTIONS, NO_RENDER, OBS_DIM, goal_distance, is_outside, physics_step, push_frame, frame_from_state
 from .vector import BatchStep, PointMassBatch, PointMassVecEnv, INFO_KEYS
 
 SPARSE_GOAL_RADIUS = 40.0
@@ -45,6 +47,8 @@ def far_starts(n: int, rng: np.random.Generator, inner: float = FAR_INNER, outer
 
 
 def _check_radii(goal_radius: float, inner: float, outer: float) -> None:
+    for name, value in (("goal_radius", goal_radius), ("far_inner", inner), ("far_outer", outer)):
+        check_number(name, value)  # a real, finite number (inf would draw infinite starts)
     if not (0 < goal_radius < inner <= outer):
         raise ValueError(f"need 0 < goal_radius < far_inner <= far_outer, got {goal_radius}, {inner}, {outer}")
 
@@ -74,7 +78,7 @@ class SparseBatch(PointMassBatch):
 
 
 class SparsePointMassVecEnv(PointMassVecEnv):
-    """Batched sparse task (gymnasium vector API, ``SAME_STEP`` autoreset like :class:`PointMassVecEnv`).
+    """Batched sparse task (gymnasium vector API, autoreset modes as :class:`PointMassVecEnv`, ``SAME_STEP`` by default).
 
     :param num_envs: number of copies.
     :param goal_radius: radius of the goal disc.
@@ -82,6 +86,7 @@ class SparsePointMassVecEnv(PointMassVecEnv):
     :param far_outer: outer radius of the start ring.
     :param max_steps: episode length limit.
     :param render_mode: only ``None`` is supported.
+    :param autoreset_mode: as :class:`PointMassVecEnv`'s.
     """
 
     def __init__(
@@ -93,9 +98,10 @@ class SparsePointMassVecEnv(PointMassVecEnv):
         far_outer: float = FAR_OUTER,
         max_steps: int = MAX_STEPS,
         render_mode: str | None = None,
+        autoreset_mode: AutoresetMode | str = AutoresetMode.SAME_STEP,
     ) -> None:
         _check_radii(goal_radius, far_inner, far_outer)
-        super().__init__(num_envs, max_steps=max_steps, render_mode=render_mode)
+        super().__init__(num_envs, max_steps=max_steps, render_mode=render_mode, autoreset_mode=autoreset_mode)
         self._core = SparseBatch(self.num_envs, goal_radius, self.max_steps)
         self.goal_radius, self.far_inner, self.far_outer = float(goal_radius), float(far_inner), float(far_outer)
 
@@ -138,6 +144,13 @@ class SparsePointMassEnv(gym.Env[np.ndarray, np.int64]):
         self.action_space = spaces.Discrete(N_ACTIONS)
         self.render_mode = None
         self._done = True
+
+    def render(self) -> None:
+        """Not supported: the env has no render modes.
+
+        :raises NotImplementedError: always.
+        """
+        raise NotImplementedError(NO_RENDER.format(type(self).__name__))
 
     def _info(self) -> dict[str, Any]:
         info = self._core.info()
