@@ -369,3 +369,15 @@ def test_next_step_mode_takes_gymnasium_observation_wrappers_and_sb3_refuses_it(
         PointMassVecEnv(2, autoreset_mode="next")
     with pytest.raises(ValueError, match="reset_mask"):
         PointMassVecEnv(2).reset(seed=0, options={"reset_mask": [True, False]})
+
+
+def test_quadrant_and_a_fixed_start_are_refused_together() -> None:
+    """Both given, one would be ignored silently: the env names the conflict."""
+    with pytest.raises(ValueError, match="quadrant= .* or start= .* not both"):
+        PointMassGoalEnv(quadrant=2, start=(100.0, 0.0))
+    assert PointMassGoalEnv(quadrant=2).reset(seed=0)[1]["position"][0] <= 0.0  # quadrant 2: x <= 0
+    np.testing.assert_allclose(PointMassGoalEnv(start=(100.0, 0.0)).reset(seed=0)[1]["position"], [100.0, 0.0])
+    with pytest.raises(ValueError, match="not both"):
+        PointMassVecEnv(2, quadrant=1, start=(100.0, 0.0))
+    with pytest.raises(ValueError, match="not both"):
+        gym.make(ENV_ID, quadrant=3, start=(0.0, -250.0))

@@ -251,6 +251,18 @@ def check_quadrant(quadrant: int | None) -> int | None:
         raise ValueError(f"quadrant must be None or one of the ints 1, 2, 3, 4, got {quadrant!r}") from None
 
 
+def check_starts(quadrant: int | None, start: Sequence[float] | np.ndarray | None) -> tuple[int | None, np.ndarray | None]:
+    """Validate an env's start choice: ring starts in ``quadrant`` (or the whole ring), or one fixed ``start``.
+
+    :return: ``(quadrant, start)`` checked; both given is refused (one would be ignored).
+    """
+    quadrant = check_quadrant(quadrant)
+    point = None if start is None else as_point(start, "start")
+    if quadrant is not None and point is not None:
+        raise ValueError(f"pass quadrant= (ring starts in quadrant {quadrant}) or start= (one fixed start), not both")
+    return quadrant, point
+
+
 def ring_starts(n: int, rng: np.random.Generator | int | None, quadrant: int | None = None) -> np.ndarray:
     """Random start positions on the ring ``200 <= d <= 300`` (Eq. 4) or one quadrant of it (Eq. 19).
 
@@ -308,7 +320,7 @@ class PointMassGoalEnv(gym.Env[np.ndarray, np.int64]):
     ``is_success`` (= ``reached``, for SB3) and ``outside`` (outside the arena now).
 
     :param quadrant: ``None`` to start anywhere on the ring (Eq. 4), ``1..4`` for Eq. 19.
-    :param start: a fixed start ``(x, y)`` instead of the ring (Eq. 13 evaluation).
+    :param start: a fixed start ``(x, y)`` instead of the ring (Eq. 13 evaluation); not with ``quadrant``.
     :param terminate_outside: whether leaving the arena ends the episode with -10.
     :param max_steps: episode length limit.
     :param render_mode: only ``None`` is supported.
@@ -328,8 +340,7 @@ class PointMassGoalEnv(gym.Env[np.ndarray, np.int64]):
             raise ValueError(f"PointMassGoalEnv has no render modes, got render_mode={render_mode!r}")
         if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
             raise ValueError(f"max_steps must be a positive int, got {max_steps!r}")
-        self.quadrant = check_quadrant(quadrant)
-        self.start = None if start is None else as_point(start, "start")
+        self.quadrant, self.start = check_starts(quadrant, start)
         self.terminate_outside = check_flag("terminate_outside", terminate_outside)
         self.max_steps = int(max_steps)
         self.render_mode = None

@@ -37,7 +37,7 @@ from .env import (
     NO_RENDER,
     OBS_DIM,
     as_point,
-    check_quadrant,
+    check_starts,
     flatten_frames,
     frame_from_state,
     goal_distance,
@@ -185,8 +185,7 @@ class PointMassVecEnv(VectorEnv):
             raise ValueError(f"autoreset_mode must be an AutoresetMode or one of {modes}, got {autoreset_mode!r}") from None
         self._core = PointMassBatch(num_envs, terminate_outside, max_steps)
         self.num_envs = self._core.num_envs
-        self.quadrant = check_quadrant(quadrant)
-        self.start = None if start is None else as_point(start, "start")
+        self.quadrant, self.start = check_starts(quadrant, start)
         self.terminate_outside = self._core.terminate_outside
         self.max_steps = self._core.max_steps
         self.render_mode = None
