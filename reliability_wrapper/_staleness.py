@@ -64,6 +64,9 @@ class Settings:
         super().__setattr__(name, value)  # type: ignore[misc]
         if name in self.scoring_settings:
             _GENERATION[0] += 1
+            config = self.__dict__.get("config")
+            if isinstance(config, dict) and name in config:
+                config[name] = value  # what a checkpoint records is what scoring reads
 
 
 def generation() -> int:

@@ -96,3 +96,20 @@ def test_a_damaged_file_leaves_a_trained_monitor_untouched(tmp_path, damage: str
     with pytest.raises(CheckpointError):
         load_checkpoint(tmp_path / "bad.safetensors", into=m)
     assert state_digest(m) == before
+
+
+def test_a_setting_assigned_after_construction_is_what_the_checkpoint_records(tmp_path) -> None:
+    """``est.standardize = ...`` after construction: the saved config and a rebuilt estimator follow it."""
+    from reliability_wrapper import ReliabilityEstimator
+
+    est = ReliabilityEstimator(3, hidden=(8,), seed=0)
+    g = torch.Generator().manual_seed(0)
+    for _ in range(20):
+        est.update(torch.randn(64, 3, generator=g) * 5 + 2, torch.rand(64, 3, generator=g) * 40 - 20)
+    est.standardize = not est.standardize
+    assert est.config["standardize"] == est.standardize
+    save_checkpoint(est, tmp_path / "est.safetensors")
+    back = load_checkpoint(tmp_path / "est.safetensors")
+    assert back.standardize == est.standardize
+    x = torch.randn(16, 3, generator=g) * 5 + 2
+    torch.testing.assert_close(back.reliability(x), est.reliability(x), rtol=0, atol=0)
