@@ -55,7 +55,8 @@ class Settings:
     """Mixin: assigning one of ``scoring_settings`` (plain attributes that scoring reads) bumps :func:`generation`.
 
     Caches keyed on the generation then re-read them (:meth:`PackedEstimators._structure
-    <reliability_wrapper.fused.PackedEstimators._structure>` compares their values).
+    <reliability_wrapper.fused.PackedEstimators._structure>` compares their values), and a
+    ``config`` dict holding the setting records the new value (what a checkpoint saves).
     """
 
     scoring_settings: frozenset[str] = frozenset()
