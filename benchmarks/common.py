@@ -133,6 +133,41 @@ def check_refit(cfg: AgentConfig) -> None:
                          f"{cfg.refit_rollout_steps} and {cfg.refit_rollout_eps}")
 
 
+AGENT_RANGES: dict[str, tuple[float | None, float | None]] = {
+    "full_steps": (0, None), "quadrant_steps": (0, None), "n_envs": (1, None), "learning_starts": (0, None),
+    "buffer_size": (1, None), "batch_size": (1, None), "l1": (0, None), "gamma": (0, 1),
+    "exploration_fraction": (0, 1), "exploration_final_eps": (0, 1), "estimator_every": (1, None),
+    "estimator_batch": (1, None), "check_every": (1, None), "stop_goal_ratio": (0, 1), "final_estimator_updates": (0, None),
+}
+"""Inclusive ``(low, high)`` of every numeric :class:`AgentConfig` field (``None``: unbounded)."""
+
+
+def check_ranges(cfg: Any, ranges: dict[str, tuple[float | None, float | None]]) -> None:
+    """Refuse a config field outside its inclusive range, naming its flag (before anything trains).
+
+    :param cfg: a config dataclass.
+    :param ranges: field name -> ``(low, high)``, ``None`` for an open end.
+    :raises ValueError: ``--flag-name must be ..., got ...``.
+    """
+    for name, (lo, hi) in ranges.items():
+        v = getattr(cfg, name)
+        if (lo is not None and not v >= lo) or (hi is not None and not v <= hi):
+            want = f"in [{lo}, {hi}]" if lo is not None and hi is not None else f">= {lo}" if lo is not None else f"<= {hi}"
+            raise ValueError(f"--{name.replace('_', '-')} must be {want}, got {v}")
+
+
+def check_agent(cfg: AgentConfig) -> None:
+    """Refuse an agent config the trainers cannot run (ranges, Adam's rate, the network); see also :func:`check_refit`.
+
+    :raises ValueError: naming the flag and the value.
+    """
+    check_ranges(cfg, AGENT_RANGES)
+    if not cfg.learning_rate > 0 or not 0 < cfg.tau <= 1:
+        raise ValueError(f"--learning-rate must be > 0 and --tau in (0, 1], got {cfg.learning_rate} and {cfg.tau}")
+    if not cfg.net_arch or any(int(h) < 1 for h in cfg.net_arch):
+        raise ValueError(f"--net-arch needs at least one hidden size, each >= 1, got {tuple(cfg.net_arch)}")
+
+
 def q_values(output: Any) -> torch.Tensor:
     """Q-values from a monitor's output: SB3 gives the tensor, TorchRL a TensorDict."""
     return output if isinstance(output, torch.Tensor) else output["action_value"]

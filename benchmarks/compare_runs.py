@@ -1,6 +1,6 @@
 """Tabulate reliability against goal-achievement ratio across MLflow runs.
 
-    python benchmarks/compare_runs.py                       # sqlite:///mlflow.db here
+    python benchmarks/compare_runs.py                       # sqlite:///mlflow.db here ($MLFLOW_TRACKING_URI if set)
     python benchmarks/compare_runs.py --tracking-uri http://127.0.0.1:5000 --experiment pointmass_full
 
 One row per child run of ``pointmass_full`` (a model or a switching rule): its mean
@@ -11,9 +11,10 @@ and from the grid, and the goal ratio per bin of start reliability.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from jobs import cli
+from reliability_wrapper.integrations.mlflow import TrackingUnavailableError, check_tracking_uri, default_tracking_uri
 
 COLUMNS = {
     "reliability AUROC": "reliability/auroc_inside_vs_outside",
@@ -24,11 +25,20 @@ COLUMNS = {
 
 
 def table(tracking_uri: str, experiment: str) -> list[dict[str, object]]:
-    """One dict per child run, oldest parent first."""
+    """One dict per child run, oldest parent first.
+
+    :raises TrackingUnavailableError: no store at ``tracking_uri`` (a missing sqlite file is not created).
+    :raises LookupError: the store has no experiment ``experiment`` (the message lists those it has).
+    """
     import mlflow
 
-    mlflow.set_tracking_uri(tracking_uri)
-    runs = mlflow.search_runs(experiment_names=[experiment], output_format="list", order_by=["attributes.start_time ASC"])
+    check_tracking_uri(tracking_uri, must_exist=True)
+    client = mlflow.tracking.MlflowClient(tracking_uri=tracking_uri)
+    exp = client.get_experiment_by_name(experiment)
+    if exp is None:
+        names = sorted(e.name for e in client.search_experiments())
+        raise LookupError(f"no experiment {experiment!r} in {tracking_uri}; it holds {names} (choose one with --experiment)")
+    runs = client.search_runs([exp.experiment_id], order_by=["attributes.start_time ASC"], max_results=50_000)
     rows = []
     for run in runs:
         if "mlflow.parentRunId" not in run.data.tags:
@@ -61,15 +71,18 @@ def markdown(rows: list[dict[str, object]]) -> str:
 class Config:
     """Which runs to compare."""
 
-    tracking_uri: str = "sqlite:///mlflow.db"
-    """MLflow tracking URI of the benchmark's store"""
+    tracking_uri: str = field(default_factory=default_tracking_uri)
+    """MLflow tracking URI of the benchmark's store (default: $MLFLOW_TRACKING_URI when set, else sqlite:///mlflow.db)"""
     experiment: str = "pointmass_full"
     """MLflow experiment name"""
 
 
 def main(argv: list[str] | None = None) -> str:
     args = cli(Config, argv, description=__doc__.split("\n\n")[0])
-    text = markdown(table(args.tracking_uri, args.experiment))
+    try:
+        text = markdown(table(args.tracking_uri, args.experiment))
+    except (TrackingUnavailableError, LookupError) as exc:
+        raise SystemExit(f"compare_runs: {exc}") from exc
     print(text)
     return text
 

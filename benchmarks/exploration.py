@@ -25,16 +25,16 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from reliability_wrapper.integrations.mlflow import DEFAULT_TRACKING_URI, RunLogger
+from reliability_wrapper.integrations.mlflow import RunLogger, default_tracking_uri
 
-from jobs import cli, run_jobs
+from jobs import cli, run_jobs, writable_dir
 
 BONUSES = ("none", "rnd", "reliability")
 TASKS = ("sparse_pointmass", "mountaincar")
@@ -84,8 +84,8 @@ class Config:
     """points per learning curve"""
     workers: int = 2
     """worker processes for the runs (0 = all cores)"""
-    tracking_uri: str = DEFAULT_TRACKING_URI
-    """MLflow tracking URI"""
+    tracking_uri: str = field(default_factory=default_tracking_uri)
+    """MLflow tracking URI (default: $MLFLOW_TRACKING_URI when set, else sqlite:///mlflow.db here)"""
     experiment: str = "exploration"
     """MLflow experiment name"""
     out: str = "runs/exploration"
@@ -357,8 +357,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     cfg = parse_args(argv)
     torch.set_num_threads(1)
     logger = RunLogger(cfg.experiment, cfg.tracking_uri, run_name=f"exploration-{cfg.algo}-{time.strftime('%Y%m%d-%H%M%S')}")
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = writable_dir(cfg.out)
     t0 = time.perf_counter()
     jobs = [(cfg, task, bonus, seed) for task in cfg.tasks for bonus in cfg.bonuses for seed in range(cfg.seeds)]
     with logger.parent(params=dataclasses.asdict(cfg), tags={"benchmark": "exploration"}):

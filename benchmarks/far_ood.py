@@ -30,8 +30,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
-from dataclasses import dataclass
-from pathlib import Path
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -39,9 +38,9 @@ import torch
 
 import far_agents
 from common import set_tail_quantile
-from jobs import cli
+from jobs import cli, writable_dir
 from reliability_wrapper import BoxSampler, ReliabilityMonitor
-from reliability_wrapper.integrations.mlflow import DEFAULT_TRACKING_URI, RunLogger
+from reliability_wrapper.integrations.mlflow import RunLogger, default_tracking_uri
 from reliability_wrapper.metrics import auroc
 from reliability_wrapper.pointmass import consistent_frames
 from reliability_wrapper.pointmass.env import TERMINAL_SPEED
@@ -94,8 +93,8 @@ class Config:
     """states per far kind"""
     steps_scale: float = 1.0
     """factor on every agent's environment steps"""
-    tracking_uri: str = DEFAULT_TRACKING_URI
-    """MLflow tracking URI"""
+    tracking_uri: str = field(default_factory=default_tracking_uri)
+    """MLflow tracking URI (default: $MLFLOW_TRACKING_URI when set, else sqlite:///mlflow.db here)"""
     experiment: str = "far_ood"
     """MLflow experiment name"""
     out: str = "runs/far_ood"
@@ -262,8 +261,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     cfg = parse_args(argv)
     torch.set_num_threads(1)
     logger = RunLogger(cfg.experiment, cfg.tracking_uri, run_name=f"far_ood-{time.strftime('%Y%m%d-%H%M%S')}")
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = writable_dir(cfg.out)
     t_start = time.perf_counter()
     per_seed: dict[str, dict[str, list[dict[str, float]]]] = {d: {} for d in cfg.designs}
     agent_stats: dict[str, list[dict[str, float]]] = {}

@@ -36,17 +36,16 @@ import dataclasses
 import json
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
-from pathlib import Path
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
 
-from jobs import cli
+from jobs import cli, writable_dir
 from reliability_wrapper import ReliabilityMonitor, ShellSampler, input_of
-from reliability_wrapper.integrations.mlflow import DEFAULT_TRACKING_URI, RunLogger
+from reliability_wrapper.integrations.mlflow import RunLogger, default_tracking_uri
 from reliability_wrapper.metrics import auroc
 
 TAPS = ("input", "features", "both")
@@ -70,8 +69,8 @@ class Config:
     """states per group"""
     out: str = "runs/far_other_tasks"
     """folder for summary.json and table.md"""
-    tracking_uri: str = DEFAULT_TRACKING_URI
-    """MLflow tracking URI"""
+    tracking_uri: str = field(default_factory=default_tracking_uri)
+    """MLflow tracking URI (default: $MLFLOW_TRACKING_URI when set, else sqlite:///mlflow.db here)"""
     experiment: str = "far_other_tasks"
     """MLflow experiment name"""
     neighbours: int = 256
@@ -322,8 +321,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     torch.set_num_threads(1)
     ekw = {"far_neighbours": cfg.neighbours or None}
     logger = RunLogger(cfg.experiment, cfg.tracking_uri, run_name=f"far_other_tasks-{time.strftime('%Y%m%d-%H%M%S')}")
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = writable_dir(cfg.out)
     results: dict[str, dict[str, float]] = {}
     seconds: dict[str, float] = {}
     with logger.parent(params=dataclasses.asdict(cfg), tags={"benchmark": "far_other_tasks"}):

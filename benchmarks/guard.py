@@ -30,7 +30,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -40,13 +40,13 @@ from torch import nn
 
 from reliability_wrapper import ReliabilityGuard, ReliabilityMonitor, input_of, mlp, threshold_for
 from reliability_wrapper.guard import accept_rates
-from reliability_wrapper.integrations.mlflow import DEFAULT_TRACKING_URI, RunLogger
+from reliability_wrapper.integrations.mlflow import RunLogger, default_tracking_uri
 from reliability_wrapper.metrics import auroc
 from reliability_wrapper.pointmass import N_ACTIONS, OBS_DIM, ConsistentStateSampler, decode_observation
 from reliability_wrapper.pointmass import goal_seeking_policy, grid_starts, ring_starts, rollout, score_map
 from reliability_wrapper.pointmass.odd import NEAR_GOAL, map_accept_rates, odd_map, visited_regions
 
-from jobs import cli, run_jobs
+from jobs import cli, run_jobs, writable_dir
 from guard_report import KINDS, aggregate, done_when, markdown, transfer
 
 
@@ -97,8 +97,8 @@ class Config:
     """random subsets per size in the sample-size study"""
     workers: int = 1
     """worker processes for the seeds (0: one per core)"""
-    tracking_uri: str = DEFAULT_TRACKING_URI
-    """MLflow tracking URI: the sqlite file in the working directory, or http://host:port"""
+    tracking_uri: str = field(default_factory=default_tracking_uri)
+    """MLflow tracking URI: the sqlite file in the working directory ($MLFLOW_TRACKING_URI when set), or http://host:port"""
     experiment: str = "guard"
     """MLflow experiment name"""
     out: str = "runs/guard"
@@ -300,8 +300,7 @@ def run_seed(cfg: Config, seed: int, out: str) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     cfg = cli(Config, argv, description=__doc__.split("\n\n")[0])
     torch.set_num_threads(1)
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = writable_dir(cfg.out)
     logger = RunLogger(cfg.experiment, cfg.tracking_uri, run_name=f"guard-{time.strftime('%Y%m%d-%H%M%S')}")
     t0 = time.perf_counter()
     with logger.parent(params=dataclasses.asdict(cfg), tags={"benchmark": "guard"}):

@@ -6,7 +6,9 @@ from __future__ import annotations
 import dataclasses
 import os
 import sys
+import tempfile
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any, TypeVar
 
 import torch
@@ -35,6 +37,28 @@ def cli(cls: type[C], argv: Sequence[str] | None = None, description: str | None
     return tyro.cli(cls, args=args, default=default, description=description)
 
 
+def writable_dir(path: str | os.PathLike[str]) -> Path:
+    """Make the ``--out`` folder (parents too) and prove it takes a file, before anything trains.
+
+    :param path: the folder.
+    :return: it, as a :class:`~pathlib.Path`.
+    :raises SystemExit: naming the folder and why it cannot be written (a file in the way, no
+        permission, a read-only or immutable folder; root passes mode bits, so a file is written).
+    """
+    out = Path(path)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=out):
+            pass
+    except OSError as exc:
+        raise SystemExit(f"--out {str(out)!r} cannot be written: {exc.strerror or exc}") from exc
+    return out
+
+
+class JobError(RuntimeError):
+    """A job of :func:`run_jobs` raised: the message names the job; the job's own error is the cause."""
+
+
 def run_jobs(fn: Callable[..., R], jobs: Sequence[tuple], workers: int = 1, ray_address: str | None = None) -> list[R]:
     """Run independent jobs ``fn(*job)`` serially, in worker processes, or as Ray tasks; results in job order.
 
@@ -42,6 +66,10 @@ def run_jobs(fn: Callable[..., R], jobs: Sequence[tuple], workers: int = 1, ray_
     job's result depends only on its arguments: the same seeds give the same numbers
     serially, in parallel or on a cluster. Jobs must not log to MLflow themselves: the
     caller logs their results, so every run lands in the caller's store.
+
+    The first job to raise stops the others: jobs not started are cancelled, running
+    worker processes are ended, and :class:`JobError` names the job (the job's own
+    exception is its ``__cause__``). An interrupt (Ctrl-C) stops the workers the same way.
 
     :param fn: a module-level function (picklable).
     :param jobs: one argument tuple per job.
@@ -51,6 +79,7 @@ def run_jobs(fn: Callable[..., R], jobs: Sequence[tuple], workers: int = 1, ray_
         extra. The cluster's workers must be able to import this repository (its root and
         ``benchmarks/`` are put on their ``PYTHONPATH``).
     :return: ``[fn(*job) for job in jobs]``.
+    :raises JobError: a job raised.
     """
     if ray_address:
         return _ray_jobs(fn, jobs, ray_address)
@@ -58,13 +87,57 @@ def run_jobs(fn: Callable[..., R], jobs: Sequence[tuple], workers: int = 1, ray_
     if workers < 1:
         raise ValueError(f"workers must be >= 0, got {workers}")
     if workers == 1 or len(jobs) <= 1:
-        return [fn(*job) for job in jobs]
+        results = []
+        for i, job in enumerate(jobs):
+            try:
+                results.append(fn(*job))
+            except Exception as exc:
+                raise _job_error(fn, jobs, i, exc) from exc
+        return results
     import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
 
-    with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp.get_context("spawn"), initializer=_one_thread) as pool:
+    pool = ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp.get_context("spawn"), initializer=_one_thread)
+    try:
         futures = [pool.submit(fn, *job) for job in jobs]
-        return [f.result() for f in futures]
+        wait(futures, return_when=FIRST_EXCEPTION)
+        for i, f in enumerate(futures):
+            exc = f.exception() if f.done() and not f.cancelled() else None
+            if exc is not None and not isinstance(exc, Exception):
+                raise exc  # a worker's KeyboardInterrupt (Ctrl-C reaches the whole process group)
+            if exc is not None:
+                raise _job_error(fn, jobs, i, exc) from exc
+        results = [f.result() for f in futures]
+    except BaseException:
+        _stop(pool)
+        raise
+    pool.shutdown()
+    return results
+
+
+def _job_error(fn: Callable[..., Any], jobs: Sequence[tuple], i: int, exc: BaseException) -> JobError:
+    args = ", ".join(_short(a) for a in jobs[i])
+    name = getattr(fn, "__name__", repr(fn))
+    return JobError(f"job {i + 1} of {len(jobs)}, {name}({args}), raised {type(exc).__name__}: {exc}")
+
+
+def _short(arg: Any) -> str:
+    """A job argument for an error message: a config dataclass by its class name only."""
+    if dataclasses.is_dataclass(arg) and not isinstance(arg, type):
+        return f"{type(arg).__name__}(...)"
+    text = repr(arg)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+def _stop(pool: Any) -> None:
+    """Cancel the jobs not started and end the running workers (a failed job or an interrupt)."""
+    processes = list((getattr(pool, "_processes", None) or {}).values())  # shutdown() forgets them
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in processes:
+        if p.is_alive():
+            p.terminate()
+    for p in processes:
+        p.join(timeout=10)
 
 
 def _one_thread() -> None:

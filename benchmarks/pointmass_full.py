@@ -38,14 +38,14 @@ import torch
 from reliability_wrapper import BoxSampler
 from reliability_wrapper.pointmass import OBS_DIM, ConsistentStateSampler, grid_starts, ring_starts
 from reliability_wrapper.pointmass import RolloutResult, rollout, score_map
-from reliability_wrapper.integrations.mlflow import DEFAULT_TRACKING_URI, RunLogger, log_comparison
+from reliability_wrapper.integrations.mlflow import RunLogger, default_tracking_uri, log_comparison
 from reliability_wrapper.metrics import auroc, goal_ratio_by_bin, spearman
 from reliability_wrapper.pointmass import inside_arena, on_ring, outside_arena
 
 import pools
-from common import AgentConfig, check_refit, scored_policy
+from common import AgentConfig, check_agent, check_ranges, check_refit, scored_policy
 from dqn_trainers import TRAINERS
-from jobs import cli, run_jobs
+from jobs import cli, run_jobs, writable_dir
 from pointmass_claims import check_claims, markdown
 
 TAPS = ("input", "features", "both")
@@ -98,8 +98,8 @@ class Config(AgentConfig):
     """estimator updates of each competence monitor (as many as the paper monitor's refit)"""
     samplers: tuple[str, ...] = ("consistent", "box")
     """irrelevant-state samplers compared on the full model (the first one is the main one)"""
-    tracking_uri: str = DEFAULT_TRACKING_URI
-    """MLflow tracking URI: the sqlite file in the working directory, or http://host:port"""
+    tracking_uri: str = field(default_factory=default_tracking_uri)
+    """MLflow tracking URI: the sqlite file in the working directory ($MLFLOW_TRACKING_URI when set), or http://host:port"""
     experiment: str = "pointmass_full"
     """MLflow experiment name"""
     out: str = "runs/pointmass_full"
@@ -353,25 +353,35 @@ def parse_args(argv: list[str] | None = None) -> Config:
     cfg = cli(Config, argv, description=__doc__.split("\n\n")[0])
     if cfg.framework not in TRAINERS:
         raise SystemExit(f"--framework must be one of {sorted(TRAINERS)}, got {cfg.framework!r}")
+    if not cfg.samplers:
+        raise SystemExit("--samplers needs at least one sampler (consistent, box); the first is the main one")
     for name in cfg.samplers:
         make_sampler(name)
     try:
         check_refit(cfg)
     except ValueError as exc:
         raise SystemExit(f"--refit-source: {exc}") from exc
-    if not 0.0 <= cfg.tie_margin <= 1.0:
-        raise SystemExit(f"--tie-margin must be in [0, 1], got {cfg.tie_margin}")
-    if cfg.attempts < 1 or cfg.workers < 0:
-        raise SystemExit(f"--attempts must be >= 1 and --workers >= 0, got {cfg.attempts} and {cfg.workers}")
+    try:
+        check_agent(cfg)
+        check_ranges(cfg, RANGES)
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from exc
     return cfg
+
+
+RANGES: dict[str, tuple[float | None, float | None]] = {
+    "seeds": (1, None), "workers": (0, None), "ring_starts": (1, None), "own_starts": (1, None), "solved_ratio": (0, 1),
+    "attempts": (1, None), "anti_goal_steps": (0, None), "tie_margin": (0, 1), "competence_starts": (1, None),
+    "competence_eps": (0, 1), "competence_updates": (0, None),
+}
+"""Inclusive ranges of this benchmark's own numeric fields (the agent's: ``common.AGENT_RANGES``)."""
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     cfg = parse_args(argv)
     torch.set_num_threads(1)
     logger = RunLogger(cfg.experiment, cfg.tracking_uri, run_name=f"pointmass_full-{cfg.framework}-{time.strftime('%Y%m%d-%H%M%S')}")
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = writable_dir(cfg.out)
     t_start = time.perf_counter()
     with logger.parent(params=dataclasses.asdict(cfg), tags={"benchmark": "pointmass_full"}):
         # wave 1: every model of every seed is its own job, heaviest first; wave 2: each seed's pools

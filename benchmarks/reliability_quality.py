@@ -29,7 +29,7 @@ import dataclasses
 import hashlib
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -38,11 +38,11 @@ import torch
 
 from reliability_wrapper import BoxSampler, GaussianSampler, MixtureSampler, ReliabilityMonitor
 from reliability_wrapper.pointmass import OBS_DIM, ConsistentStateSampler, grid_starts, observation_from_state
-from reliability_wrapper.integrations.mlflow import DEFAULT_TRACKING_URI, RunLogger
+from reliability_wrapper.integrations.mlflow import RunLogger, default_tracking_uri
 
-from common import AgentConfig, set_tail_quantile
+from common import AgentConfig, check_agent, check_ranges, set_tail_quantile
 from dqn_trainers import train_sb3
-from jobs import cli, run_jobs
+from jobs import cli, run_jobs, writable_dir
 from quality_metrics import aggregate, ranking_metrics, transfer_metrics
 from quality_tables import KINDS, PAIRS, TAPS, report
 
@@ -130,8 +130,8 @@ class Config(AgentConfig):
     """in-distribution states scored per model (a sample of its replay observations)"""
     cache: str = "/tmp/reliability_quality_agents"
     """folder for the trained DQNs and their replay observations (reused when the budgets match)"""
-    tracking_uri: str = DEFAULT_TRACKING_URI
-    """MLflow tracking URI"""
+    tracking_uri: str = field(default_factory=default_tracking_uri)
+    """MLflow tracking URI (default: $MLFLOW_TRACKING_URI when set, else sqlite:///mlflow.db here)"""
     experiment: str = "reliability_quality"
     """MLflow experiment name"""
     out: str = "runs/reliability_quality"
@@ -362,6 +362,11 @@ def parse_args(argv: list[str] | None = None) -> Config:
         raise SystemExit(f"--seeds must be >= 2 (the seed transfer pairs seed s with s+1), got {cfg.seeds}")
     if not 0.5 < cfg.accept < 1.0:
         raise SystemExit(f"--accept must be in (0.5, 1), got {cfg.accept}")
+    try:
+        check_agent(cfg)
+        check_ranges(cfg, {"workers": (0, None), "batch": (1, None), "id_states": (2, None), "updates_scale": (0, None)})
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from exc
     return cfg
 
 
@@ -370,8 +375,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     cfg = parse_args(argv)
     torch.set_num_threads(1)
     logger = RunLogger(cfg.experiment, cfg.tracking_uri, run_name=f"reliability_quality-{time.strftime('%Y%m%d-%H%M%S')}")
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = writable_dir(cfg.out)
     t_start = time.perf_counter()
     with logger.parent(params=dataclasses.asdict(cfg), tags={"benchmark": "reliability_quality"}):
         models = [(kind, s) for kind in ("full", "quadrant") for s in range(cfg.seeds)]

@@ -3,7 +3,8 @@
 ``mlflow`` is imported lazily; ``pip install 'reliability-wrapper[mlflow]'`` brings it.
 The default store is the embedded sqlite file ``sqlite:///mlflow.db`` in the working
 directory (MLflow 3 refuses the plain ``file:`` store), so ``mlflow ui`` run there
-shows the runs; pass a server's ``http://host:port`` to log there instead.
+shows the runs, or ``$MLFLOW_TRACKING_URI`` when it is set; pass a server's
+``http://host:port`` to log there instead (an explicit URI wins over both).
 
 Experiments created here carry MLflow's experiment-kind tag
 (:data:`EXPERIMENT_KIND_TAG` = :data:`TRAINING_KIND`), so the MLflow UI opens them on
@@ -40,11 +41,14 @@ __all__ = [
     "comparison_rows",
     "comparison_view_key",
     "comparison_view_path",
+    "default_tracking_uri",
     "log_comparison",
     "require_mlflow",
 ]
 
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
+TRACKING_URI_ENV = "MLFLOW_TRACKING_URI"
+"""The environment variable MLflow reads for its tracking URI; when set, it replaces :data:`DEFAULT_TRACKING_URI`."""
 EXPERIMENT_KIND_TAG = "mlflow.experimentKind"
 """The experiment tag MLflow 3's UI reads to choose an experiment's landing page."""
 TRAINING_KIND = "custom_model_development"
@@ -63,6 +67,12 @@ class TrackingUnavailableError(RuntimeError):
     """The tracking URI cannot be used: say so before any training starts."""
 
 
+def default_tracking_uri() -> str:
+    """The store used when none is given: ``$MLFLOW_TRACKING_URI`` when set (as MLflow itself does),
+    else :data:`DEFAULT_TRACKING_URI`; an explicit URI (``--tracking-uri``) wins over both."""
+    return os.environ.get(TRACKING_URI_ENV) or DEFAULT_TRACKING_URI
+
+
 def require_mlflow() -> Any:
     """Import mlflow, or fail with the install hint."""
     if importlib.util.find_spec("mlflow") is None:
@@ -72,14 +82,28 @@ def require_mlflow() -> Any:
     return mlflow
 
 
-def check_tracking_uri(uri: str, timeout: float = 5.0) -> str:
-    """Check that ``uri`` can take runs; return it unchanged.
+def check_tracking_uri(uri: str, timeout: float = 5.0, *, must_exist: bool = False) -> str:
+    """Check that ``uri`` can take runs (or, with ``must_exist``, holds a store to read); return it unchanged.
 
     ``http(s)://`` servers must answer ``/health``; ``sqlite:///`` files need a
-    writable directory; the plain ``file:`` store is refused by MLflow 3.
+    writable directory (and, with ``must_exist``, must exist: reading a missing file
+    would create an empty store); the plain ``file:`` store is refused by MLflow 3.
 
-    :raises TrackingUnavailableError: naming the problem and the fix.
+    :param uri: the tracking URI.
+    :param timeout: seconds to wait for a server's ``/health``.
+    :param must_exist: the caller reads runs: a missing sqlite file is an error.
+    :raises TrackingUnavailableError: naming the problem and the fix (and ``$MLFLOW_TRACKING_URI``
+        when the URI came from it).
     """
+    try:
+        return _check_tracking_uri(uri, timeout, must_exist)
+    except TrackingUnavailableError as exc:
+        if os.environ.get(TRACKING_URI_ENV) == uri:
+            raise TrackingUnavailableError(f"{exc} (the URI comes from ${TRACKING_URI_ENV})") from exc
+        raise
+
+
+def _check_tracking_uri(uri: str, timeout: float, must_exist: bool) -> str:
     if uri.startswith(("http://", "https://")):
         try:
             with urllib.request.urlopen(uri.rstrip("/") + "/health", timeout=timeout) as r:
@@ -96,6 +120,11 @@ def check_tracking_uri(uri: str, timeout: float = 5.0) -> str:
         directory = path.parent if str(path.parent) else Path(".")
         if not directory.is_dir():
             raise TrackingUnavailableError(f"the sqlite store's directory {directory} does not exist")
+        if must_exist and not path.is_file():
+            raise TrackingUnavailableError(
+                f"no MLflow store at {path.resolve()}: run the benchmark in this directory first, or pass the "
+                f"store's --tracking-uri (sqlite:///<path to mlflow.db> or http://host:port)"
+            )
         if not os.access(directory, os.W_OK):
             raise TrackingUnavailableError(f"the sqlite store's directory {directory} is not writable")
         return uri
@@ -123,13 +152,14 @@ class RunLogger:
     """One parent run per experiment invocation, one child run per model or rule.
 
     :param experiment: MLflow experiment name.
-    :param tracking_uri: where to log; checked before anything else happens.
+    :param tracking_uri: where to log; checked before anything else happens; ``None``:
+        :func:`default_tracking_uri` (``$MLFLOW_TRACKING_URI``, else :data:`DEFAULT_TRACKING_URI`).
     :param run_name: the parent run's name.
     """
 
-    def __init__(self, experiment: str, tracking_uri: str = DEFAULT_TRACKING_URI, run_name: str | None = None) -> None:
+    def __init__(self, experiment: str, tracking_uri: str | None = None, run_name: str | None = None) -> None:
         self.mlflow = require_mlflow()
-        self.tracking_uri = check_tracking_uri(tracking_uri)
+        self.tracking_uri = check_tracking_uri(tracking_uri or default_tracking_uri())
         self.mlflow.set_tracking_uri(self.tracking_uri)
         self.experiment = experiment
         self.run_name = run_name
