@@ -40,7 +40,10 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--episodes", type=int, default=10, help="evaluation episodes (ordinary states)")
     p.add_argument("--kick", type=float, default=1.5, help="size of the velocity perturbation")
     p.add_argument("--seed", type=int, default=0)
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    if args.timesteps < 1 or args.episodes < 1:  # refused before training, not after it
+        p.error(f"--timesteps and --episodes must be >= 1, got {args.timesteps} and {args.episodes}")
+    return args
 
 
 def play(reliable: ReliableModel, env: gym.Env, obs: np.ndarray, max_steps: int = 500) -> tuple[list[np.ndarray], int]:

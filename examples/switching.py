@@ -63,7 +63,10 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--batch-size", type=int, default=1024)
     p.add_argument("--starts", type=int, default=200, help="ring starts to roll out from")
     p.add_argument("--seed", type=int, default=0)
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    if args.steps < 0 or args.batch_size < 1 or args.starts < 1:  # refused before training, not after it
+        p.error(f"--steps must be >= 0, --batch-size and --starts >= 1; got {args.steps}, {args.batch_size}, {args.starts}")
+    return args
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:

@@ -85,7 +85,7 @@ def test_ctrl_c_during_the_main_job_ends_its_mlflow_run_failed(tmp_path: Path) -
             time.sleep(0.5)
         time.sleep(4.0)  # the workers start and train
         assert proc.poll() is None
-        os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in a terminal does
+        os.kill(proc.pid, signal.SIGINT)  # the parent alone (kill -INT, an IDE's stop): the workers hear nothing
         t0 = time.perf_counter()
         proc.communicate(timeout=60)
         stopped_after = time.perf_counter() - t0
@@ -93,7 +93,7 @@ def test_ctrl_c_during_the_main_job_ends_its_mlflow_run_failed(tmp_path: Path) -
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
     assert proc.returncode != 0
-    assert stopped_after < 30, stopped_after  # not after the remaining jobs of the quick run
+    assert stopped_after < 30, stopped_after  # not after the remaining jobs of the quick run (the workers are ended)
     runs = mlflow.MlflowClient(uri).search_runs([mlflow.MlflowClient(uri).get_experiment_by_name("interrupted").experiment_id])
     assert runs and {r.info.status for r in runs} <= {"FAILED", "KILLED"}
 
