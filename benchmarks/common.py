@@ -17,6 +17,8 @@ import torch
 from reliability_wrapper import ReliabilityMonitor
 from reliability_wrapper.pointmass import RolloutResult
 
+from jobs import check_ranges
+
 SamplerFn = Callable[[int, torch.Generator], torch.Tensor]
 
 
@@ -140,20 +142,6 @@ AGENT_RANGES: dict[str, tuple[float | None, float | None]] = {
     "estimator_batch": (1, None), "check_every": (1, None), "stop_goal_ratio": (0, 1), "final_estimator_updates": (0, None),
 }
 """Inclusive ``(low, high)`` of every numeric :class:`AgentConfig` field (``None``: unbounded)."""
-
-
-def check_ranges(cfg: Any, ranges: dict[str, tuple[float | None, float | None]]) -> None:
-    """Refuse a config field outside its inclusive range, naming its flag (before anything trains).
-
-    :param cfg: a config dataclass.
-    :param ranges: field name -> ``(low, high)``, ``None`` for an open end.
-    :raises ValueError: ``--flag-name must be ..., got ...``.
-    """
-    for name, (lo, hi) in ranges.items():
-        v = getattr(cfg, name)
-        if (lo is not None and not v >= lo) or (hi is not None and not v <= hi):
-            want = f"in [{lo}, {hi}]" if lo is not None and hi is not None else f">= {lo}" if lo is not None else f"<= {hi}"
-            raise ValueError(f"--{name.replace('_', '-')} must be {want}, got {v}")
 
 
 def check_agent(cfg: AgentConfig) -> None:

@@ -34,7 +34,7 @@ import torch
 
 from reliability_wrapper.integrations.mlflow import RunLogger, default_tracking_uri
 
-from jobs import cli, run_jobs, writable_dir
+from jobs import check_ranges, cli, run_jobs, writable_dir
 
 BONUSES = ("none", "rnd", "reliability")
 TASKS = ("sparse_pointmass", "mountaincar")
@@ -350,6 +350,17 @@ def parse_args(argv: list[str] | None = None) -> Config:
             raise SystemExit(f"--bonuses: unknown bonus {bonus!r}; known: {BONUSES}")
     if cfg.algo not in ("ppo", "dqn"):
         raise SystemExit(f"--algo must be ppo or dqn, got {cfg.algo!r}")
+    try:
+        check_ranges(cfg, {
+            "seeds": (1, None), "steps_sparse_pointmass": (1, None), "steps_mountaincar": (1, None), "beta_sparse_pointmass": (0, None),
+            "beta_mountaincar": (0, None), "goal_radius": (0, None), "n_envs": (1, None), "learning_rate": (0, None),
+            "n_steps": (1, None), "n_epochs": (1, None), "gamma": (0, 1), "out_features": (1, None), "eval_episodes": (1, None),
+            "curve_points": (1, None), "workers": (0, None),
+        })
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from exc
+    if not cfg.tasks or not cfg.bonuses or not cfg.hidden or min(cfg.hidden) < 1:
+        raise SystemExit(f"--tasks and --bonuses need at least one name, --hidden sizes >= 1; got {cfg.tasks}, {cfg.bonuses}, {cfg.hidden}")
     return cfg
 
 

@@ -46,7 +46,7 @@ from reliability_wrapper.pointmass import N_ACTIONS, OBS_DIM, ConsistentStateSam
 from reliability_wrapper.pointmass import goal_seeking_policy, grid_starts, ring_starts, rollout, score_map
 from reliability_wrapper.pointmass.odd import NEAR_GOAL, map_accept_rates, odd_map, visited_regions
 
-from jobs import cli, run_jobs, writable_dir
+from jobs import check_ranges, cli, run_jobs, writable_dir
 from guard_report import KINDS, aggregate, done_when, markdown, transfer
 
 
@@ -297,8 +297,32 @@ def run_seed(cfg: Config, seed: int, out: str) -> dict[str, Any]:
             "odd_maps": {name: omap.values.tolist() for name, omap in maps.items()}}
 
 
-def main(argv: list[str] | None = None) -> dict[str, Any]:
+RANGES: dict[str, tuple[float | None, float | None]] = {
+    "seeds": (1, None), "quadrant": (1, 4), "train_starts": (1, None), "holdout_starts": (1, None), "bc_steps": (0, None),
+    "dagger_rounds": (0, None), "dagger_steps": (0, None), "estimator_updates": (1, None), "batch_size": (1, None),
+    "expert_damping": (0, None), "fallback_damping": (0, None), "accept": (0, 1), "train_noise": (0, None),
+    "ring_starts": (1, None), "calib_draws": (1, None), "workers": (0, None),
+}
+"""Inclusive ranges of the numeric fields."""
+
+
+def parse_args(argv: list[str] | None = None) -> Config:
+    """Flags from the dataclass fields; ``--quick`` sets small budgets; a value it cannot use is refused at once."""
     cfg = cli(Config, argv, description=__doc__.split("\n\n")[0])
+    try:
+        check_ranges(cfg, RANGES)
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from exc
+    if cfg.tap not in ("input", "features", "both"):
+        raise SystemExit(f"--tap must be input, features or both, got {cfg.tap!r}")
+    if not cfg.noise or min(cfg.noise) < 0 or not cfg.calib_sizes or min(cfg.calib_sizes) < 2 or min(cfg.hysteresis) < 1:
+        raise SystemExit(f"--noise needs levels >= 0, --calib-sizes sizes >= 2 and --hysteresis k, m >= 1; got "
+                         f"{cfg.noise}, {cfg.calib_sizes} and {cfg.hysteresis}")
+    return cfg
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    cfg = parse_args(argv)
     torch.set_num_threads(1)
     out = writable_dir(cfg.out)
     logger = RunLogger(cfg.experiment, cfg.tracking_uri, run_name=f"guard-{time.strftime('%Y%m%d-%H%M%S')}")

@@ -37,6 +37,20 @@ def cli(cls: type[C], argv: Sequence[str] | None = None, description: str | None
     return tyro.cli(cls, args=args, default=default, description=description)
 
 
+def check_ranges(cfg: Any, ranges: dict[str, tuple[float | None, float | None]]) -> None:
+    """Refuse a config field outside its inclusive range, naming its flag (before anything trains).
+
+    :param cfg: a config dataclass.
+    :param ranges: field name -> ``(low, high)``, ``None`` for an open end.
+    :raises ValueError: ``--flag-name must be ..., got ...``.
+    """
+    for name, (lo, hi) in ranges.items():
+        v = getattr(cfg, name)
+        if (lo is not None and not v >= lo) or (hi is not None and not v <= hi):
+            want = f"in [{lo}, {hi}]" if lo is not None and hi is not None else f">= {lo}" if lo is not None else f"<= {hi}"
+            raise ValueError(f"--{name.replace('_', '-')} must be {want}, got {v}")
+
+
 def writable_dir(path: str | os.PathLike[str]) -> Path:
     """Make the ``--out`` folder (parents too) and prove it takes a file, before anything trains.
 

@@ -43,9 +43,9 @@ from reliability_wrapper.metrics import auroc, goal_ratio_by_bin, spearman
 from reliability_wrapper.pointmass import inside_arena, on_ring, outside_arena
 
 import pools
-from common import AgentConfig, check_agent, check_ranges, check_refit, scored_policy
+from common import AgentConfig, check_agent, check_refit, scored_policy
 from dqn_trainers import TRAINERS
-from jobs import cli, run_jobs, writable_dir
+from jobs import check_ranges, cli, run_jobs, writable_dir
 from pointmass_claims import check_claims, markdown
 
 TAPS = ("input", "features", "both")

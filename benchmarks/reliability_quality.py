@@ -40,9 +40,9 @@ from reliability_wrapper import BoxSampler, GaussianSampler, MixtureSampler, Rel
 from reliability_wrapper.pointmass import OBS_DIM, ConsistentStateSampler, grid_starts, observation_from_state
 from reliability_wrapper.integrations.mlflow import RunLogger, default_tracking_uri
 
-from common import AgentConfig, check_agent, check_ranges, set_tail_quantile
+from common import AgentConfig, check_agent, set_tail_quantile
 from dqn_trainers import train_sb3
-from jobs import cli, run_jobs, writable_dir
+from jobs import check_ranges, cli, run_jobs, writable_dir
 from quality_metrics import aggregate, ranking_metrics, transfer_metrics
 from quality_tables import KINDS, PAIRS, TAPS, report
 

@@ -113,6 +113,34 @@ def test_pointmass_full_refuses_bad_flags_before_anything_starts(flags: str) -> 
     assert info.value.code not in (0, None)
 
 
+@pytest.mark.parametrize("module, flags", [
+    ("guard", "--seeds 0"), ("guard", "--quadrant 5"), ("guard", "--tap bogus"), ("guard", "--accept 1.5"),
+    ("guard", "--noise"), ("guard", "--hysteresis 0 3"), ("exploration", "--seeds 0"), ("exploration", "--n-envs 0"),
+    ("exploration", "--hidden"), ("exploration", "--eval-episodes 0"), ("reliability_quality", "--workers -1"),
+])
+def test_other_benchmarks_refuse_bad_flags_before_anything_starts(module: str, flags: str) -> None:
+    mod = __import__(module)
+    with pytest.raises(SystemExit, match=flags.split()[0]):
+        mod.parse_args(["--quick", *flags.split()])
+    mod.parse_args([])
+    mod.parse_args(["--quick"])
+
+
+def test_a_deleted_experiment_is_named_with_the_fix(tmp_path) -> None:
+    import mlflow
+
+    from reliability_wrapper.integrations.mlflow import RunLogger, TrackingUnavailableError
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    logger = RunLogger("gone", uri)
+    with logger.parent():
+        pass
+    mlflow.MlflowClient(uri).delete_experiment(logger.experiment_id)
+    with pytest.raises(TrackingUnavailableError, match="'gone' .* was deleted: restore it"):
+        with RunLogger("gone", uri).parent():
+            pass
+
+
 def test_defaults_and_quick_budgets_pass_the_checks() -> None:
     import pointmass_full
     import reliability_quality

@@ -170,6 +170,11 @@ class RunLogger:
     def _experiment_id(self) -> str:
         client = self.mlflow.tracking.MlflowClient()
         exp = client.get_experiment_by_name(self.experiment)
+        if exp is not None and exp.lifecycle_stage == "deleted":  # MLflow keeps the name taken; a run there fails
+            raise TrackingUnavailableError(
+                f"experiment {self.experiment!r} (id {exp.experiment_id}) in {self.tracking_uri} was deleted: restore it "
+                f"(mlflow experiments restore --experiment-id {exp.experiment_id}) or choose another experiment name"
+            )
         if exp is not None:
             if EXPERIMENT_KIND_TAG not in exp.tags:  # made elsewhere: open it on its runs too
                 client.set_experiment_tag(exp.experiment_id, EXPERIMENT_KIND_TAG, TRAINING_KIND)
