@@ -227,3 +227,33 @@ def test_compare_runs_on_a_missing_store_or_experiment_says_so_and_creates_nothi
     assert all(v != v for k, v in rows["seed0/quadrant1"].items() if isinstance(v, float))  # NaN, not a crash
     monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
     assert "seed0/full" in compare_runs.main(["--experiment", "made"])
+
+
+SIGTERM_SCRIPT = """
+import sys, time
+from reliability_wrapper.integrations.mlflow import RunLogger
+logger = RunLogger("terminated", sys.argv[1], run_name="parent")
+with logger.parent():
+    with logger.child("child"):
+        print("ready", flush=True)
+        time.sleep(120)
+"""
+
+
+def test_sigterm_inside_an_open_run_ends_it_failed_not_running(tmp_path) -> None:
+    import mlflow
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen([sys.executable, "-c", SIGTERM_SCRIPT, uri], env=env, cwd=tmp_path, stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        proc.send_signal(signal.SIGTERM)  # `kill`, `timeout`, a batch scheduler's stop
+        assert proc.wait(timeout=60) == 128 + signal.SIGTERM
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    client = mlflow.MlflowClient(uri)
+    runs = client.search_runs([client.get_experiment_by_name("terminated").experiment_id])
+    assert {r.data.tags["mlflow.runName"]: r.info.status for r in runs} == {"parent": "FAILED", "child": "FAILED"}
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the test process's own handler untouched
