@@ -3,7 +3,8 @@
 ``mlflow`` is imported lazily; ``pip install 'reliability-wrapper[mlflow]'`` brings it.
 The default store is the embedded sqlite file ``sqlite:///mlflow.db`` in the working
 directory (MLflow 3 refuses the plain ``file:`` store), so ``mlflow ui`` run there
-shows the runs; pass a server's ``http://host:port`` to log there instead.
+shows the runs, or ``$MLFLOW_TRACKING_URI`` when it is set; pass a server's
+``http://host:port`` to log there instead (an explicit URI wins over both).
 
 Experiments created here carry MLflow's experiment-kind tag
 (:data:`EXPERIMENT_KIND_TAG` = :data:`TRAINING_KIND`), so the MLflow UI opens them on
@@ -27,6 +28,8 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
+from ._mlflow_parts import _chart, _check_points, _rows, _sigterm_exits, _spearman, _table
+
 __all__ = [
     "COMPARE_GOAL_RATIO",
     "COMPARE_RELIABILITY",
@@ -40,11 +43,14 @@ __all__ = [
     "comparison_rows",
     "comparison_view_key",
     "comparison_view_path",
+    "default_tracking_uri",
     "log_comparison",
     "require_mlflow",
 ]
 
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
+TRACKING_URI_ENV = "MLFLOW_TRACKING_URI"
+"""The environment variable MLflow reads for its tracking URI; when set, it replaces :data:`DEFAULT_TRACKING_URI`."""
 EXPERIMENT_KIND_TAG = "mlflow.experimentKind"
 """The experiment tag MLflow 3's UI reads to choose an experiment's landing page."""
 TRAINING_KIND = "custom_model_development"
@@ -63,6 +69,12 @@ class TrackingUnavailableError(RuntimeError):
     """The tracking URI cannot be used: say so before any training starts."""
 
 
+def default_tracking_uri() -> str:
+    """The store used when none is given: ``$MLFLOW_TRACKING_URI`` when set (as MLflow itself does),
+    else :data:`DEFAULT_TRACKING_URI`; an explicit URI (``--tracking-uri``) wins over both."""
+    return os.environ.get(TRACKING_URI_ENV) or DEFAULT_TRACKING_URI
+
+
 def require_mlflow() -> Any:
     """Import mlflow, or fail with the install hint."""
     if importlib.util.find_spec("mlflow") is None:
@@ -72,14 +84,28 @@ def require_mlflow() -> Any:
     return mlflow
 
 
-def check_tracking_uri(uri: str, timeout: float = 5.0) -> str:
-    """Check that ``uri`` can take runs; return it unchanged.
+def check_tracking_uri(uri: str, timeout: float = 5.0, *, must_exist: bool = False) -> str:
+    """Check that ``uri`` can take runs (or, with ``must_exist``, holds a store to read); return it unchanged.
 
     ``http(s)://`` servers must answer ``/health``; ``sqlite:///`` files need a
-    writable directory; the plain ``file:`` store is refused by MLflow 3.
+    writable directory (and, with ``must_exist``, must exist: reading a missing file
+    would create an empty store); the plain ``file:`` store is refused by MLflow 3.
 
-    :raises TrackingUnavailableError: naming the problem and the fix.
+    :param uri: the tracking URI.
+    :param timeout: seconds to wait for a server's ``/health``.
+    :param must_exist: the caller reads runs: a missing sqlite file is an error.
+    :raises TrackingUnavailableError: naming the problem and the fix (and ``$MLFLOW_TRACKING_URI``
+        when the URI came from it).
     """
+    try:
+        return _check_tracking_uri(uri, timeout, must_exist)
+    except TrackingUnavailableError as exc:
+        if os.environ.get(TRACKING_URI_ENV) == uri:
+            raise TrackingUnavailableError(f"{exc} (the URI comes from ${TRACKING_URI_ENV})") from exc
+        raise
+
+
+def _check_tracking_uri(uri: str, timeout: float, must_exist: bool) -> str:
     if uri.startswith(("http://", "https://")):
         try:
             with urllib.request.urlopen(uri.rstrip("/") + "/health", timeout=timeout) as r:
@@ -96,6 +122,11 @@ def check_tracking_uri(uri: str, timeout: float = 5.0) -> str:
         directory = path.parent if str(path.parent) else Path(".")
         if not directory.is_dir():
             raise TrackingUnavailableError(f"the sqlite store's directory {directory} does not exist")
+        if must_exist and not path.is_file():
+            raise TrackingUnavailableError(
+                f"no MLflow store at {path.resolve()}: run the benchmark in this directory first, or pass the "
+                f"store's --tracking-uri (sqlite:///<path to mlflow.db> or http://host:port)"
+            )
         if not os.access(directory, os.W_OK):
             raise TrackingUnavailableError(f"the sqlite store's directory {directory} is not writable")
         return uri
@@ -123,13 +154,14 @@ class RunLogger:
     """One parent run per experiment invocation, one child run per model or rule.
 
     :param experiment: MLflow experiment name.
-    :param tracking_uri: where to log; checked before anything else happens.
+    :param tracking_uri: where to log; checked before anything else happens; ``None``:
+        :func:`default_tracking_uri` (``$MLFLOW_TRACKING_URI``, else :data:`DEFAULT_TRACKING_URI`).
     :param run_name: the parent run's name.
     """
 
-    def __init__(self, experiment: str, tracking_uri: str = DEFAULT_TRACKING_URI, run_name: str | None = None) -> None:
+    def __init__(self, experiment: str, tracking_uri: str | None = None, run_name: str | None = None) -> None:
         self.mlflow = require_mlflow()
-        self.tracking_uri = check_tracking_uri(tracking_uri)
+        self.tracking_uri = check_tracking_uri(tracking_uri or default_tracking_uri())
         self.mlflow.set_tracking_uri(self.tracking_uri)
         self.experiment = experiment
         self.run_name = run_name
@@ -140,6 +172,11 @@ class RunLogger:
     def _experiment_id(self) -> str:
         client = self.mlflow.tracking.MlflowClient()
         exp = client.get_experiment_by_name(self.experiment)
+        if exp is not None and exp.lifecycle_stage == "deleted":  # MLflow keeps the name taken; a run there fails
+            raise TrackingUnavailableError(
+                f"experiment {self.experiment!r} (id {exp.experiment_id}) in {self.tracking_uri} was deleted: restore it "
+                f"(mlflow experiments restore --experiment-id {exp.experiment_id}) or choose another experiment name"
+            )
         if exp is not None:
             if EXPERIMENT_KIND_TAG not in exp.tags:  # made elsewhere: open it on its runs too
                 client.set_experiment_tag(exp.experiment_id, EXPERIMENT_KIND_TAG, TRAINING_KIND)
@@ -152,9 +189,16 @@ class RunLogger:
 
     @contextlib.contextmanager
     def parent(self, params: Mapping[str, Any] | None = None, tags: Mapping[str, str] | None = None) -> Iterator[RunLogger]:
-        """Open the parent run; child runs opened inside nest under it."""
+        """Open the parent run; child runs opened inside nest under it.
+
+        An exception or Ctrl-C inside ends the open runs as ``FAILED``; so does SIGTERM (``kill``,
+        ``timeout``, a batch scheduler), which inside the block raises :class:`SystemExit` (143)
+        instead of ending the process with the runs left ``RUNNING`` (main thread, default
+        handler only; the previous handler is restored on exit).
+        """
         self.experiment_id = self._experiment_id()
-        with self.mlflow.start_run(experiment_id=self.experiment_id, run_name=self.run_name, tags=dict(tags or {})) as run:
+        with _sigterm_exits(), self.mlflow.start_run(experiment_id=self.experiment_id, run_name=self.run_name,
+                                                     tags=dict(tags or {})) as run:
             self.parent_id = run.info.run_id
             if params:
                 self.mlflow.log_params(_flat_params(params))
@@ -184,57 +228,6 @@ class RunLogger:
     def json(self, obj: Any, name: str) -> None:
         """Log a JSON-serialisable object as an artifact file."""
         self.mlflow.log_text(json.dumps(obj, indent=2, sort_keys=True, default=float), name)
-
-
-def _check_points(points: Mapping[str, tuple[float, float]], children: Mapping[str, str]) -> None:
-    if not points:
-        raise ValueError("log_comparison needs at least one child run; points is empty")
-    for name, pair in points.items():
-        if name not in children:
-            raise ValueError(f"{name!r} is not a child run of this parent; its children are {sorted(children)}")
-        for what, v in zip(("reliability", "goal ratio"), pair):
-            if not (math.isfinite(float(v)) and 0.0 <= float(v) <= 1.0):
-                raise ValueError(f"{name!r}: {what} must be a finite number in [0, 1], got {v}")
-
-
-def _rows(points: Mapping[str, tuple[float, float]]) -> list[dict[str, Any]]:
-    rows = [{"run": n, "reliability": float(r), "goal_ratio": float(g)} for n, (r, g) in points.items()]
-    return sorted(rows, key=lambda row: (-row["reliability"], row["run"]))
-
-
-def _spearman(rows: list[dict[str, Any]]) -> float:
-    from ..metrics import spearman
-
-    if len(rows) < 3:
-        return math.nan
-    return spearman([r["reliability"] for r in rows], [r["goal_ratio"] for r in rows])
-
-
-def _table(rows: list[dict[str, Any]], labels: tuple[str, str], rho: float) -> str:
-    lines = [f"| run | {labels[0]} | {labels[1]} |", "|---|---|---|"]
-    lines += [f"| {r['run']} | {r['reliability']:.4f} | {r['goal_ratio']:.4f} |" for r in rows]
-    note = f"{rho:.3f}" if math.isfinite(rho) else "n/a (fewer than 3 runs, or a constant column)"
-    return "\n".join(lines) + f"\n\nSpearman rank correlation across the {len(rows)} runs: {note}\n"
-
-
-def _chart(rows: list[dict[str, Any]], labels: tuple[str, str], rho: float, title: str, path: Path) -> Path:
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(7.0, 5.0))
-    ax = fig.add_subplot()
-    groups = sorted({r["run"].rsplit("/", 1)[-1] for r in rows})  # "seed0/full" and "seed1/full" share a colour
-    for i, group in enumerate(groups):
-        pts = [r for r in rows if r["run"].rsplit("/", 1)[-1] == group]
-        ax.scatter([r["reliability"] for r in pts], [r["goal_ratio"] for r in pts], s=45, color=f"C{i % 10}",
-                   marker="os^Dv<>ph*"[(i // 10) % 10], label=group, edgecolor="k", linewidth=0.5)
-    ax.set(xlim=(-0.03, 1.03), ylim=(-0.03, 1.03), xlabel=labels[0], ylabel=labels[1])
-    ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=8, loc="best", ncol=2 if len(groups) > 6 else 1)
-    rho_text = f"Spearman {rho:.2f}" if math.isfinite(rho) else "Spearman n/a"
-    ax.set_title(f"{title} ({len(rows)} runs, {rho_text})", fontsize=10)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, format="png", dpi=100, bbox_inches="tight")
-    return path
 
 
 def log_comparison(
