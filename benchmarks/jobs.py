@@ -173,4 +173,18 @@ def _ray_jobs(fn: Callable[..., R], jobs: Sequence[tuple], address: str) -> list
         path = os.pathsep.join([os.path.dirname(here), here, os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)
         ray.init(address=address, runtime_env={"env_vars": {"PYTHONPATH": path}}, log_to_driver=False)
     task = ray.remote(num_cpus=1)(_one_thread_call)
-    return ray.get([task.remote(fn, *job) for job in jobs])
+    refs = [task.remote(fn, *job) for job in jobs]
+    index = {ref: i for i, ref in enumerate(refs)}
+    results: dict[int, R] = {}
+    pending = list(refs)
+    while pending:  # as they finish: the first failure stops the rest at once, named as run_jobs names it
+        done, pending = ray.wait(pending, num_returns=1)
+        for ref in done:
+            try:
+                results[index[ref]] = ray.get(ref)
+            except Exception as exc:
+                for other in pending:
+                    ray.cancel(other, force=True)
+                cause = getattr(exc, "cause", None) or exc  # a RayTaskError carries the job's own exception
+                raise _job_error(fn, jobs, index[ref], cause) from cause
+    return [results[i] for i in range(len(jobs))]

@@ -89,6 +89,12 @@ def test_quick_sweep_on_a_local_ray_head(tmp_path: Path) -> None:
         run = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "reliability_quality.py"), *argv],
                              capture_output=True, text=True, timeout=900, cwd=ROOT, env=env)
         assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+        # a job that raises on the cluster is named as run_jobs names it in processes
+        failing = ("import math, jobs\ntry:\n    jobs.run_jobs(math.sqrt, [(4.0,), (-1.0,)], ray_address=%r)\n"
+                   "except jobs.JobError as e:\n    print('JOBERROR', e, type(e.__cause__).__name__)\n") % f"127.0.0.1:{port}"
+        named = subprocess.run([sys.executable, "-c", failing], capture_output=True, text=True, timeout=300,
+                               cwd=ROOT / "benchmarks", env={**env, "PYTHONPATH": os.pathsep.join([str(ROOT), str(ROOT / "benchmarks")])})
+        assert "JOBERROR job 2 of 2, sqrt(-1.0), raised ValueError: math domain error ValueError" in named.stdout, named.stdout + named.stderr[-3000:]
     finally:
         head.terminate()
         try:
