@@ -152,6 +152,10 @@ def _stop(pool: Any) -> None:
             p.terminate()
     for p in processes:
         p.join(timeout=10)
+    for p in processes:  # still there (e.g. blocked reading torch's libraries from a cold disk): SIGKILL
+        if p.is_alive():
+            p.kill()
+            p.join(timeout=60)
 
 
 def _one_thread() -> None:
