@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 
-from jobs import cli
+from jobs import check_ranges, cli
 
 from reliability_wrapper.pointmass import N_ACTIONS, PointMassGoalEnv, PointMassVecEnv
 
@@ -65,6 +65,10 @@ def main(cfg: Config) -> dict[str, float]:
     :param cfg: the configuration.
     :return: ``{"sync": ..., "batched": ..., "ratio": ...}`` in steps per second.
     """
+    try:
+        check_ranges(cfg, {"num_envs": (1, None), "steps": (1, None), "rounds": (1, None), "seed": (0, None)})
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from exc
     actions = np.random.default_rng(cfg.seed).integers(0, N_ACTIONS, size=(cfg.steps, cfg.num_envs))
     sync = gym.vector.SyncVectorEnv(
         [PointMassGoalEnv for _ in range(cfg.num_envs)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP

@@ -38,7 +38,7 @@ import torch
 
 import far_agents
 from common import set_tail_quantile
-from jobs import cli, writable_dir
+from jobs import check_ranges, cli, writable_dir
 from reliability_wrapper import BoxSampler, ReliabilityMonitor
 from reliability_wrapper.integrations.mlflow import RunLogger, default_tracking_uri
 from reliability_wrapper.metrics import auroc
@@ -253,6 +253,10 @@ def parse_args(argv: list[str] | None = None) -> Config:
         raise SystemExit(f"unknown agents or designs: {bad}; agents: {list(far_agents.AGENTS)}, designs: {list(DESIGNS)}")
     if cfg.seeds < 1 or cfg.updates < 1:
         raise SystemExit("--seeds and --updates must be >= 1")
+    try:
+        check_ranges(cfg, {"batch": (1, None), "scored": (1, None), "far": (1, None), "steps_scale": (1e-9, None)})
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from exc
     return cfg
 
 

@@ -43,7 +43,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from jobs import cli, writable_dir
+from jobs import check_items, check_ranges, cli, writable_dir
 from reliability_wrapper import ReliabilityMonitor, ShellSampler, input_of
 from reliability_wrapper.integrations.mlflow import RunLogger, default_tracking_uri
 from reliability_wrapper.metrics import auroc
@@ -318,6 +318,11 @@ def table(results: dict[str, dict[str, float]]) -> str:
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     """Train every task, score every group, print and log the table; return the summary."""
     cfg = cli(Config, argv, description=__doc__.split("\n\n")[0])
+    try:
+        check_items(cfg, {"tasks": (None, list(TASKS))})
+        check_ranges(cfg, {"seed": (0, None), "steps_scale": (1e-9, None), "n": (1, None), "neighbours": (0, None)})
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from exc
     torch.set_num_threads(1)
     ekw = {"far_neighbours": cfg.neighbours or None}
     logger = RunLogger(cfg.experiment, cfg.tracking_uri, run_name=f"far_other_tasks-{time.strftime('%Y%m%d-%H%M%S')}")

@@ -51,6 +51,23 @@ def check_ranges(cfg: Any, ranges: dict[str, tuple[float | None, float | None]])
             raise ValueError(f"--{name.replace('_', '-')} must be {want}, got {v}")
 
 
+def check_items(cfg: Any, fields: dict[str, tuple[float | None, Sequence[str] | None]]) -> None:
+    """Refuse an empty tuple field, or an item below its minimum or outside its known names, naming the flag.
+
+    :param cfg: a config dataclass.
+    :param fields: field name -> ``(low, names)``: each item ``>= low`` (numbers) or one of ``names``.
+    :raises ValueError: ``--flag-name ...``.
+    """
+    for name, (lo, names) in fields.items():
+        items, flag = tuple(getattr(cfg, name)), f"--{name.replace('_', '-')}"
+        if not items:
+            raise ValueError(f"{flag} needs at least one value")
+        if names is not None and (bad := [x for x in items if x not in names]):
+            raise ValueError(f"{flag}: unknown {bad}; choose among {list(names)}")
+        if lo is not None and (bad := [x for x in items if not x >= lo]):
+            raise ValueError(f"{flag} values must be >= {lo}, got {bad}")
+
+
 def writable_dir(path: str | os.PathLike[str]) -> Path:
     """Make the ``--out`` folder (parents too) and prove it takes a file, before anything trains.
 

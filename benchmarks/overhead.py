@@ -35,7 +35,7 @@ from torch import nn
 from reliability_wrapper import ReliabilityEstimator, ReliabilityMonitor, input_of
 from reliability_wrapper.fused import PackedEstimators, fused_update
 
-from jobs import cli
+from jobs import check_items, check_ranges, cli
 from reliability_wrapper.networks import DEFAULT_HIDDEN, DEFAULT_OUT
 
 
@@ -403,6 +403,16 @@ def render(res: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     cfg = cli(Config, argv, description=__doc__.split("\n")[0])
+    try:
+        check_ranges(cfg, {"repeats": (1, None), "block_s": (1e-9, None), "train_batch": (1, None), "train_rounds": (1, None),
+                           "auroc_updates": (1, None), "seed": (0, None), "n_starts": (1, None)})
+        check_items(cfg, {"batch_sizes": (1, None), "net_arch": (1, None), "auroc_seeds": (0, None), "auroc_sizes": (None, None)})
+        for text in cfg.auroc_sizes:  # each reads like 16-16x4 (parse_size says so otherwise), every width >= 1
+            hidden, out = parse_size(text)
+            if min((*hidden, out)) < 1:
+                raise ValueError(f"--auroc-sizes: every width must be >= 1, got {text!r}")
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from exc
     torch.set_num_threads(1)
     start = time.perf_counter()
     sizes = {"hidden": DEFAULT_HIDDEN, "out_features": DEFAULT_OUT}  # the library's defaults

@@ -265,3 +265,28 @@ def test_sigterm_inside_an_open_run_ends_it_failed_not_running(tmp_path) -> None
     runs = client.search_runs([client.get_experiment_by_name("terminated").experiment_id])
     assert {r.data.tags["mlflow.runName"]: r.info.status for r in runs} == {"parent": "FAILED", "child": "FAILED"}
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the test process's own handler untouched
+
+
+@pytest.mark.parametrize("module, flags", [
+    ("overhead", "--batch-sizes 0 64"), ("overhead", "--batch-sizes"), ("overhead", "--repeats 0"),
+    ("overhead", "--block-s 0"), ("overhead", "--net-arch 64 0"), ("overhead", "--auroc-sizes 8x0"),
+    ("overhead", "--auroc-seeds"), ("far_other_tasks", "--tasks bogus"), ("far_other_tasks", "--tasks"),
+    ("far_other_tasks", "--n 0"), ("far_other_tasks", "--steps-scale 0"), ("far_other_tasks", "--neighbours -1"),
+    ("far_ood", "--batch 0"), ("far_ood", "--far 0"), ("far_ood", "--steps-scale -1"),
+    ("env_speed", "--num-envs 0"), ("env_speed", "--steps 0"), ("env_speed", "--rounds 0"),
+])
+def test_every_benchmark_refuses_bad_flags_before_anything_starts(module: str, flags: str, tmp_path, monkeypatch) -> None:
+    """The measurement benchmarks too: the flag is named at once, nothing is trained, timed or logged."""
+    monkeypatch.chdir(tmp_path)  # the default store, were one opened, would be made here
+    mod = __import__(module)
+    argv = ["--quick", *flags.split()]
+    t0 = time.perf_counter()
+    with pytest.raises(SystemExit, match=flags.split()[0]) as info:
+        if module == "env_speed":
+            mod.main(jobs.cli(mod.Config, argv))
+        elif module == "far_ood":
+            mod.parse_args(argv)
+        else:
+            mod.main(argv)
+    assert info.value.code not in (0, None) and time.perf_counter() - t0 < 20
+    assert list(tmp_path.iterdir()) == []
