@@ -251,10 +251,9 @@ def parse_args(argv: list[str] | None = None) -> Config:
     bad = [a for a in cfg.agents if a not in far_agents.AGENTS] + [d for d in cfg.designs if d not in DESIGNS]
     if bad or not cfg.agents or not cfg.designs:
         raise SystemExit(f"unknown agents or designs: {bad}; agents: {list(far_agents.AGENTS)}, designs: {list(DESIGNS)}")
-    if cfg.seeds < 1 or cfg.updates < 1:
-        raise SystemExit("--seeds and --updates must be >= 1")
     try:
-        check_ranges(cfg, {"batch": (1, None), "scored": (1, None), "far": (1, None), "steps_scale": (1e-9, None)})
+        check_ranges(cfg, {"seeds": (1, None), "updates": (1, None), "batch": (1, None), "scored": (1, None), "far": (1, None),
+                           "steps_scale": (1e-9, None)})
     except ValueError as exc:
         raise SystemExit(str(exc)) from exc
     return cfg

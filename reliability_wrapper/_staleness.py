@@ -46,11 +46,6 @@ def _bump_buffer(module: Any, name: str, value: Any) -> None:
         _GENERATION[0] += 1
 
 
-def bump() -> None:
-    """Count a change of structure that no registration hook sees (a setting that scoring reads)."""
-    _GENERATION[0] += 1
-
-
 class Settings:
     """Mixin: assigning one of ``scoring_settings`` (plain attributes that scoring reads) bumps :func:`generation`.
 

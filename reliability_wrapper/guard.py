@@ -262,7 +262,7 @@ class ReliabilityGuard:
             self._mode = self._run = self._fresh = None
             return
         idx = torch.as_tensor(rows, device=self._fresh.device)
-        if not idx.dtype == torch.bool:
+        if idx.dtype != torch.bool:
             idx = idx.reshape(-1)
             idx = idx[idx < self._fresh.numel()]  # an env never seen is fresh already
         self._mode[idx] = False

@@ -174,8 +174,8 @@ def test_torchrl_guard_module_resets_hysteresis_where_an_episode_starts() -> Non
     assert bool(td["is_init"].all()) and not bool(guard(td)["guard", "fallback"])
     renamed = ReliabilityGuardModule(scored, fallback=stop, hand_back_after=3, is_init_key="first")
     renamed.guard.threshold = guard.guard.threshold
-    for init in (True, False):
-        out = renamed(TensorDict({"observation": far[:1], "first": torch.tensor([[init]])}, batch_size=[1]))
+    for init in (True, False):  # fresh, then a second low step: the fallback drives
+        renamed(TensorDict({"observation": far[:1], "first": torch.tensor([[init]])}, batch_size=[1]))
     out = renamed(TensorDict({"observation": near[:1], "first": torch.tensor([[True]])}, batch_size=[1]))
     assert out["guard", "fallback"].tolist() == [False]
 
